@@ -1,0 +1,1 @@
+"""The UMEDA ClientApp: local data, local SGLT training, reply to the server."""

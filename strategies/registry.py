@@ -1,0 +1,87 @@
+"""Choose the server strategy with ``strategy = "<name>"`` or ``"package.module:Name"``.
+
+A registry name maps to a factory that receives the parsed :class:`UmedaConfig`.
+An import path may name a :class:`flwr.serverapp.strategy.Strategy` subclass, built
+with no arguments, or any callable taking the config and returning a Strategy, so a
+user swaps in their own strategy without editing this code.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+
+from flwr.serverapp.strategy import FedAvg, Strategy
+
+from umeda_flwr.config import ConfigError, UmedaConfig
+
+StrategyFactory = Callable[[UmedaConfig], Strategy]
+STRATEGIES: dict[str, StrategyFactory] = {}
+
+
+def register(name: str) -> Callable[[StrategyFactory], StrategyFactory]:
+    """Decorator adding a strategy factory to the registry under ``name``."""
+
+    def add(factory: StrategyFactory) -> StrategyFactory:
+        if name in STRATEGIES:
+            raise ValueError(f"strategy {name!r} is already registered")
+        STRATEGIES[name] = factory
+        return factory
+
+    return add
+
+
+@register("fedavg")
+def _fedavg(cfg: UmedaConfig) -> Strategy:
+    return FedAvg(**sampling_kwargs(cfg))
+
+
+def sampling_kwargs(cfg: UmedaConfig) -> dict[str, float | int]:
+    """Flower's node-sampling arguments from the run config, shared by every strategy."""
+    return {
+        "fraction_train": cfg.fraction_train,
+        "fraction_evaluate": cfg.fraction_evaluate,
+        "min_train_nodes": 1,
+        "min_evaluate_nodes": 1 if cfg.fraction_evaluate > 0 else 0,
+        "min_available_nodes": cfg.min_available_nodes,
+    }
+
+
+def build_strategy(cfg: UmedaConfig) -> Strategy:
+    """The strategy that ``cfg.strategy`` names; ConfigError if it names none."""
+    spec = cfg.strategy.strip()
+    if ":" not in spec:
+        if spec not in STRATEGIES:
+            raise ConfigError(
+                "strategy",
+                f"unknown strategy {spec!r}; use one of {sorted(STRATEGIES)} "
+                "or an import path 'package.module:Name'",
+            )
+        strategy = STRATEGIES[spec](cfg)
+    else:
+        obj = _import(spec)
+        if isinstance(obj, type) and issubclass(obj, Strategy):
+            strategy = obj()
+        elif callable(obj) and not isinstance(obj, type):
+            strategy = obj(cfg)
+        else:
+            raise ConfigError(
+                "strategy", f"{spec!r} is neither a Strategy subclass nor a factory function"
+            )
+    if not isinstance(strategy, Strategy):
+        raise ConfigError(
+            "strategy", f"{spec!r} returned {type(strategy).__name__}, not a Flower Strategy"
+        )
+    return strategy
+
+
+def _import(spec: str) -> object:
+    module_name, _, attr = spec.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ConfigError("strategy", f"cannot import module {module_name!r}: {err}") from err
+    try:
+        return getattr(module, attr)
+    except AttributeError:
+        raise ConfigError("strategy", f"module {module_name!r} has no {attr!r}") from None

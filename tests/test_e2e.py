@@ -1,0 +1,147 @@
+"""Real `flwr run` of the app on a local simulation SuperLink (marked e2e).
+
+The SuperLink is the one `flwr run` starts itself, as for a user, but on free ports and
+with its own FLWR_HOME, so a SuperLink the developer already runs is never touched;
+every process it spawned is stopped at the end, also when a test fails.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FLWR = Path(sys.executable).with_name("flwr")
+pytestmark = pytest.mark.e2e
+
+SMALL_RUN = (
+    "num-server-rounds=2 local-steps=3 batch-size=16 data.samples-per-client=40 "
+    "data.global-test-samples=32 model.d-model=32 model.features=16"
+)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _pids_mentioning(needle: str) -> list[int]:
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit() or int(proc.name) == os.getpid():
+            continue
+        try:
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            environ = (proc / "environ").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if needle in cmdline or needle in environ:
+            pids.append(int(proc.name))
+    return pids
+
+
+@pytest.fixture(scope="module")
+def flwr_env(tmp_path_factory):
+    home = tmp_path_factory.mktemp("flwr-home")
+    user_pkg = tmp_path_factory.mktemp("user-strategies")
+    (user_pkg / "my_strategies.py").write_text(
+        "from flwr.serverapp.strategy import FedAvg\n\n\n"
+        "class PlainFedAvg(FedAvg):\n"
+        "    '''A user's strategy: Flower's FedAvg, unchanged.'''\n"
+    )
+    env = {
+        **os.environ,
+        "FLWR_HOME": str(home),
+        "FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(_free_port()),
+        "FLWR_LOCAL_CONTROL_API_PORT": str(_free_port()),
+        "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1",
+        "PYTHONPATH": os.pathsep.join([str(user_pkg), os.environ.get("PYTHONPATH", "")]),
+        "PATH": os.pathsep.join([str(FLWR.parent), os.environ["PATH"]]),
+    }
+    yield env
+    # Stop the SuperLink `flwr run` left running and everything it started.
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        pids = _pids_mentioning(str(home))
+        for pid in pids:
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + 10
+        while pids and time.monotonic() < deadline and _pids_mentioning(str(home)):
+            time.sleep(0.2)
+
+
+def _flwr_run(env, out: Path, run_name: str, extra: str, supernodes: int = 3):
+    cmd = [
+        str(FLWR),
+        "run",
+        str(ROOT),
+        "--stream",
+        "--run-config",
+        f"{SMALL_RUN} output-dir='{out}' run-name='{run_name}' {extra}",
+        "--federation-config",
+        f"num-supernodes={supernodes}",
+    ]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=420)
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, log
+    return log
+
+
+def test_flwr_run_fedavg_writes_results(flwr_env, tmp_path):
+    log = _flwr_run(flwr_env, tmp_path, "fedavg", "strategy='fedavg'")
+    run_dir = tmp_path / "fedavg"
+    for name in ("config.toml", "results.json", "metrics.csv", "curves.png", "model.pt"):
+        assert (run_dir / name).is_file(), f"{name} missing; log:\n{log}"
+    results = json.loads((run_dir / "results.json").read_text())
+    assert [r["round"] for r in results["rounds"]] == [0, 1, 2]
+    for entry in results["rounds"][1:]:
+        for key in (
+            "mpjpe_mm",
+            "pa_mpjpe_mm",
+            "top1",
+            "loc_rmse_cm",
+            "bytes_up",
+            "bytes_down",
+            "aggregate_s",
+            "fed_mpjpe_mm",
+            "train_loss",
+        ):
+            assert entry[key] is not None, key
+        assert entry["bytes_up"] > 0 and entry["bytes_down"] > 0
+        assert {c["partition-id"] for c in entry["clients"]} == {0, 1, 2}
+    final = results["final"]
+    assert final["mean_predictor_mpjpe_mm"] > 0 and final["num_partitions"] == 3
+    assert results["config"]["strategy"] == "fedavg"
+    assert "[round 2/2]" in log
+
+
+def test_flwr_run_with_a_users_strategy_class(flwr_env, tmp_path):
+    log = _flwr_run(flwr_env, tmp_path, "user", "strategy='my_strategies:PlainFedAvg'", 2)
+    assert "Starting PlainFedAvg strategy" in log
+    results = json.loads((tmp_path / "user" / "results.json").read_text())
+    assert len(results["rounds"]) == 3 and results["final"]["num_partitions"] == 2
+
+
+def test_bad_config_stops_before_round_one(flwr_env, tmp_path):
+    cmd = [
+        str(FLWR),
+        "run",
+        str(ROOT),
+        "--stream",
+        "--run-config",
+        f"model.gate='medium' output-dir='{tmp_path}'",
+    ]
+    proc = subprocess.run(cmd, env=flwr_env, capture_output=True, text=True, timeout=300)
+    log = proc.stdout + proc.stderr
+    assert "model.gate" in log
+    assert "[ROUND 1" not in log
+    assert not any(tmp_path.iterdir())

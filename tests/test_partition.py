@@ -1,0 +1,83 @@
+"""The simulated federation: client identities, Dirichlet skew, purity, the global set."""
+
+import numpy as np
+import pytest
+
+from umeda_flwr.config import DataConfig
+from umeda_flwr.data.partition import (
+    GLOBAL_TEST_SUBJECT_BASE,
+    PROFILES,
+    action_partition,
+    client_profile,
+    load_client_data,
+    load_global_test,
+)
+from umeda_flwr.data.sensors import SCENE_NAMES
+from umeda_flwr.data.synthetic import ACTIONS
+
+CFG = DataConfig(samples_per_client=40, global_test_samples=32)
+
+
+def test_types_cycle_and_clients_spread_over_scenes():
+    profiles = [client_profile(i, 12, CFG) for i in range(12)]
+    assert [p.client_type for p in profiles[:6]] == ["A", "B", "C", "A", "B", "C"]
+    assert {p.scene for p in profiles} == set(SCENE_NAMES)
+    assert {p.profile for p in profiles if p.client_type == "A"} == {"A-wifi", "A-lidar"}
+    subjects = [s for p in profiles for s in p.subjects]
+    assert len(subjects) == len(set(subjects))
+
+
+def test_bad_partition_ids_fail():
+    with pytest.raises(ValueError, match="partition-id"):
+        client_profile(5, 5, CFG)
+    with pytest.raises(ValueError, match="num-partitions"):
+        client_profile(0, 0, CFG)
+
+
+def test_dirichlet_alpha_controls_label_skew():
+    def skew(alpha):
+        cfg = DataConfig(samples_per_client=200, dirichlet_alpha=alpha)
+        parts = action_partition(8, cfg, seed=0)
+        hist = np.stack([np.bincount(p, minlength=len(ACTIONS)) / len(p) for p in parts])
+        return np.abs(hist - 1.0 / len(ACTIONS)).sum(axis=1).mean()
+
+    assert skew(0.1) > 2 * skew(100.0)
+
+
+def test_partitions_cover_the_pool_without_overlap():
+    parts = action_partition(6, CFG, seed=1)
+    assert sum(len(p) for p in parts) == 6 * CFG.samples_per_client
+    assert all(len(p) >= 2 for p in parts)
+
+
+def test_client_data_is_a_pure_function_of_its_inputs():
+    a = load_client_data(4, 6, CFG, seed=3)
+    b = load_client_data(4, 6, CFG, seed=3)
+    c = load_client_data(4, 6, CFG, seed=4)
+    for name in a.train.inputs:
+        np.testing.assert_array_equal(a.train.inputs[name], b.train.inputs[name])
+    np.testing.assert_array_equal(a.test.pose, b.test.pose)
+    assert not np.array_equal(a.train.pose[:5], c.train.pose[:5])
+
+
+def test_client_data_matches_its_profile():
+    for pid in range(6):
+        local = load_client_data(pid, 6, CFG, seed=0)
+        spec = local.profile.sensors
+        assert set(local.train.modalities) == set(spec.modalities)
+        assert set(np.unique(local.train.subject)) <= set(local.profile.subjects)
+        assert len(local.test) >= 1 and len(local.train) > len(local.test)
+        if "lidar" in spec.modalities:
+            assert local.train.inputs["lidar"].shape[1] == spec.lidar_points
+        if spec.missing_prob > 0:
+            present = np.stack([local.train.present[m] for m in spec.modalities])
+            assert (~present).any() and present.any(axis=0).all()
+
+
+def test_global_test_set_has_unseen_subjects_and_every_profile():
+    groups = load_global_test(CFG, seed=0)
+    names = [name for name, _ in groups]
+    assert len(names) == len(set(names))
+    assert sum(len(d) for _, d in groups) == CFG.global_test_samples
+    assert all((d.subject >= GLOBAL_TEST_SUBJECT_BASE).all() for _, d in groups)
+    assert {n.split("/")[1] for n in names} == set(PROFILES)

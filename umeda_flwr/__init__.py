@@ -1,0 +1,1 @@
+"""UMEDA on Flower: privacy-preserving federated learning for device-free sensing."""

@@ -1,0 +1,248 @@
+"""One frozen, validated view of Flower's run config.
+
+Flower hands apps a flat ``run_config`` whose keys are kebab-case and whose nested
+tables are flattened with dots (``model.d-model``). :meth:`UmedaConfig.from_run_config`
+parses it once into frozen dataclasses, so the rest of the code never sees strings,
+and rejects a bad or unknown key before round 1 with a message that names it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from umeda_flwr.nn.attention import ATTENTION_KINDS, GATE_MODES
+
+CLIENT_TYPES = ("A", "B", "C")
+FEATURE_REDRAW = ("fixed", "per-round")
+DATASETS = ("synthetic",)
+
+
+class ConfigError(ValueError):
+    """A run-config value that cannot be used; the message names the key."""
+
+    def __init__(self, key: str, message: str) -> None:
+        super().__init__(f"run config '{key}': {message}")
+        self.key = key
+
+
+def _check(ok: bool, key: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(key, message)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """The embedded simulator's federation (run-config prefix ``data.``)."""
+
+    samples_per_client: int = 160
+    test_fraction: float = 0.25
+    dirichlet_alpha: float = 1.0
+    client_types: str = "A,B,C"
+    global_test_samples: int = 192
+
+    def __post_init__(self) -> None:
+        _check(self.samples_per_client >= 8, "data.samples-per-client", "must be >= 8")
+        _check(0.0 < self.test_fraction < 1.0, "data.test-fraction", "must be in (0, 1)")
+        _check(self.dirichlet_alpha > 0.0, "data.dirichlet-alpha", "must be > 0")
+        _check(self.global_test_samples >= 1, "data.global-test-samples", "must be >= 1")
+        _check(
+            bool(self.types) and all(t in CLIENT_TYPES for t in self.types),
+            "data.client-types",
+            f"must be a comma-separated list of {CLIENT_TYPES}, got {self.client_types!r}",
+        )
+
+    @property
+    def types(self) -> tuple[str, ...]:
+        """Client types cycled over partition ids, e.g. ``("A", "B", "C")``."""
+        return tuple(t.strip() for t in self.client_types.split(",") if t.strip())
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The SGLT encoder and its heads (run-config prefix ``model.``)."""
+
+    d_model: int = 64
+    heads: int = 4
+    layers: int = 2
+    features: int = 32
+    attention: str = "sglt"
+    gate: str = "soft"
+    tau: float = 0.05
+    beta: float = 0.01
+    rank: int = 0
+    feature_redraw: str = "fixed"
+    point_group: int = 8
+
+    def __post_init__(self) -> None:
+        _check(self.d_model >= 8, "model.d-model", "must be >= 8")
+        _check(self.heads >= 1, "model.heads", "must be >= 1")
+        _check(
+            self.d_model % self.heads == 0,
+            "model.d-model",
+            f"{self.d_model} is not divisible by model.heads={self.heads}",
+        )
+        _check(self.layers >= 1, "model.layers", "must be >= 1")
+        _check(self.features >= 1, "model.features", "must be >= 1")
+        _check(
+            self.attention in ATTENTION_KINDS,
+            "model.attention",
+            f"must be one of {ATTENTION_KINDS}, got {self.attention!r}",
+        )
+        _check(
+            self.gate in GATE_MODES,
+            "model.gate",
+            f"must be one of {GATE_MODES}, got {self.gate!r}",
+        )
+        _check(0.0 <= self.tau < 1.0, "model.tau", "must be in [0, 1)")
+        _check(self.beta > 0.0, "model.beta", "must be > 0")
+        _check(self.rank >= 0, "model.rank", "must be >= 0 (0 = unused)")
+        if self.gate == "rank":
+            head_dim = self.d_model // self.heads
+            _check(
+                1 <= self.rank <= head_dim,
+                "model.rank",
+                f"gate 'rank' needs 1 <= rank <= head width {head_dim}, got {self.rank}",
+            )
+        _check(self.point_group >= 1, "model.point-group", "must be >= 1")
+        _check(
+            self.feature_redraw in FEATURE_REDRAW,
+            "model.feature-redraw",
+            f"must be one of {FEATURE_REDRAW}, got {self.feature_redraw!r}",
+        )
+
+    @property
+    def head_dim(self) -> int:
+        """Width of one attention head."""
+        return self.d_model // self.heads
+
+
+@dataclass(frozen=True)
+class UmedaConfig:
+    """Everything a run needs, parsed from ``[tool.flwr.app.config]``."""
+
+    num_server_rounds: int = 10
+    strategy: str = "fedavg"
+    fraction_train: float = 1.0
+    fraction_evaluate: float = 1.0
+    min_available_nodes: int = 2
+    local_steps: int = 15
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    output_dir: str = "outputs"
+    run_name: str = ""
+    dataset: str = "synthetic"
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+    def __post_init__(self) -> None:
+        _check(self.num_server_rounds >= 1, "num-server-rounds", "must be >= 1")
+        _check(bool(self.strategy.strip()), "strategy", "must not be empty")
+        _check(0.0 < self.fraction_train <= 1.0, "fraction-train", "must be in (0, 1]")
+        _check(0.0 <= self.fraction_evaluate <= 1.0, "fraction-evaluate", "must be in [0, 1]")
+        _check(self.min_available_nodes >= 1, "min-available-nodes", "must be >= 1")
+        _check(self.local_steps >= 1, "local-steps", "must be >= 1")
+        _check(self.batch_size >= 1, "batch-size", "must be >= 1")
+        _check(self.lr > 0.0, "lr", "must be > 0")
+        _check(self.weight_decay >= 0.0, "weight-decay", "must be >= 0")
+        _check(self.seed >= 0, "seed", "must be >= 0")
+        _check(bool(self.output_dir.strip()), "output-dir", "must not be empty")
+        _check(
+            "/" not in self.run_name and self.run_name not in (".", ".."),
+            "run-name",
+            f"must be a plain folder name, got {self.run_name!r}",
+        )
+        _check(
+            self.dataset in DATASETS,
+            "dataset",
+            f"must be one of {DATASETS}, got {self.dataset!r}",
+        )
+
+    @classmethod
+    def from_run_config(cls, run_config: Mapping[str, Any]) -> UmedaConfig:
+        """Parse Flower's flat run config; unknown keys and bad values raise ConfigError."""
+        remaining = dict(run_config)
+        config = _parse_section(cls, "", remaining)
+        if remaining:
+            known = ", ".join(sorted(run_config_keys()))
+            raise ConfigError(sorted(remaining)[0], f"unknown key (known keys: {known})")
+        return config
+
+    def to_run_config(self) -> dict[str, Any]:
+        """The flat, kebab-case run config this object was parsed from."""
+        return _flatten(self, "")
+
+
+def run_config_keys() -> list[str]:
+    """Every run-config key :class:`UmedaConfig` understands."""
+    return sorted(_flatten(UmedaConfig(), ""))
+
+
+def _key(prefix: str, name: str) -> str:
+    return prefix + name.replace("_", "-")
+
+
+def _is_section(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _parse_section(cls: type, prefix: str, remaining: dict[str, Any]) -> Any:
+    hints = typing.get_type_hints(cls)
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        if _is_section(tp):
+            kwargs[f.name] = _parse_section(tp, f"{prefix}{f.name}.", remaining)
+            continue
+        key = _key(prefix, f.name)
+        if key in remaining:
+            kwargs[f.name] = _coerce(key, remaining.pop(key), tp)
+    return cls(**kwargs)
+
+
+def _coerce(key: str, value: Any, tp: Any) -> Any:
+    if isinstance(tp, types.UnionType):  # pragma: no cover - no optional keys yet
+        tp = next(t for t in typing.get_args(tp) if t is not type(None))
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(key, f"must be true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value):
+            raise ConfigError(key, f"must be an integer, got {value!r}")
+        return int(value)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(key, f"must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"must be a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config type {tp} for {key}")  # pragma: no cover
+
+
+def _flatten(obj: Any, prefix: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            out.update(_flatten(value, f"{prefix}{f.name}."))
+        else:
+            out[_key(prefix, f.name)] = value
+    return out
+
+
+__all__ = [
+    "ConfigError",
+    "DataConfig",
+    "ModelConfig",
+    "UmedaConfig",
+    "run_config_keys",
+]

@@ -1,0 +1,1 @@
+"""Data sources: the embedded multi-modal simulator, MM-Fi, and federated partitions."""

@@ -1,0 +1,148 @@
+"""What a round costs, observed from outside any strategy.
+
+:class:`MeteredGrid` wraps Flower's Grid and counts the bytes of every message sent
+to and received from nodes; :func:`instrument` wraps a strategy's ``aggregate_*``
+methods to time aggregation and keep the per-client replies. Neither changes what
+the strategy does, so a user's own strategy is measured exactly like ours.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from flwr.app import Message, RecordDict
+from flwr.serverapp import Grid
+from flwr.serverapp.strategy import Strategy
+
+
+def content_bytes(content: RecordDict) -> int:
+    """Payload bytes of a message's records (arrays, metrics, configs)."""
+    return sum(record.count_bytes() for record in content.values())
+
+
+@dataclass
+class RoundLog:
+    """Observations of the round in flight; :meth:`flush` hands them over and resets."""
+
+    bytes_up: int = 0
+    bytes_down: int = 0
+    aggregate_s: float = 0.0
+    train: dict[str, Any] = field(default_factory=dict)
+    federated: dict[str, Any] = field(default_factory=dict)
+    clients: list[dict[str, Any]] = field(default_factory=list)
+    failures: list[str] = field(default_factory=list)
+
+    def flush(self) -> dict[str, Any]:
+        """Hand over the round's observations as a flat dict and start a new round."""
+        out = {
+            "bytes_up": self.bytes_up,
+            "bytes_down": self.bytes_down,
+            "aggregate_s": self.aggregate_s,
+            "train_loss": self.train.get("train-loss"),
+            **{f"fed_{k}": v for k, v in self.federated.items()},
+            "clients": self.clients,
+            "failures": self.failures,
+        }
+        vars(self).update(vars(RoundLog()))
+        return out
+
+
+class MeteredGrid(Grid):
+    """A Grid that counts bytes down (server to nodes) and up (replies) into a RoundLog."""
+
+    def __init__(self, grid: Grid, log: RoundLog) -> None:
+        self._grid = grid
+        self._log = log
+
+    def set_run(self, run: Any) -> None:  # noqa: D102
+        self._grid.set_run(run)
+
+    @property
+    def run(self) -> Any:  # noqa: D102
+        return self._grid.run
+
+    def create_message(  # noqa: D102
+        self,
+        content: RecordDict,
+        message_type: str,
+        dst_node_id: int,
+        group_id: str,
+        ttl: float | None = None,
+    ) -> Message:
+        return self._grid.create_message(content, message_type, dst_node_id, group_id, ttl)
+
+    def get_node_ids(self) -> Iterable[int]:  # noqa: D102
+        return self._grid.get_node_ids()
+
+    def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:  # noqa: D102
+        messages = list(messages)
+        self._count_down(messages)
+        return self._grid.push_messages(messages)
+
+    def pull_messages(self, message_ids: Iterable[str]) -> Iterable[Message]:  # noqa: D102
+        replies = list(self._grid.pull_messages(message_ids))
+        self._count_up(replies)
+        return replies
+
+    def send_and_receive(  # noqa: D102
+        self, messages: Iterable[Message], *, timeout: float | None = None
+    ) -> Iterable[Message]:
+        messages = list(messages)
+        self._count_down(messages)
+        replies = list(self._grid.send_and_receive(messages, timeout=timeout))
+        self._count_up(replies)
+        return replies
+
+    def _count_down(self, messages: list[Message]) -> None:
+        self._log.bytes_down += sum(content_bytes(m.content) for m in messages)
+
+    def _count_up(self, replies: list[Message]) -> None:
+        self._log.bytes_up += sum(content_bytes(m.content) for m in replies if m.has_content())
+
+
+def instrument(strategy: Strategy, log: RoundLog) -> Strategy:
+    """Time ``strategy.aggregate_train`` and record both aggregations' inputs and outputs."""
+    aggregate_train = strategy.aggregate_train
+    aggregate_evaluate = strategy.aggregate_evaluate
+
+    def timed_train(server_round: int, replies: Iterable[Message]) -> Any:
+        replies = list(replies)
+        start = time.perf_counter()
+        arrays, metrics = aggregate_train(server_round, replies)
+        log.aggregate_s += time.perf_counter() - start
+        log.train = dict(metrics or {})
+        log.failures += [_failure(m) for m in replies if m.has_error()]
+        for m in replies:
+            if m.has_content():
+                log.clients.append(_client_entry(m, "train"))
+        return arrays, metrics
+
+    def recorded_evaluate(server_round: int, replies: Iterable[Message]) -> Any:
+        replies = list(replies)
+        metrics = aggregate_evaluate(server_round, replies)
+        log.federated = {k: v for k, v in dict(metrics or {}).items() if k != "loss"}
+        log.failures += [_failure(m) for m in replies if m.has_error()]
+        for m in replies:
+            if m.has_content():
+                log.clients.append(_client_entry(m, "evaluate"))
+        return metrics
+
+    strategy.aggregate_train = timed_train  # type: ignore[method-assign]
+    strategy.aggregate_evaluate = recorded_evaluate  # type: ignore[method-assign]
+    return strategy
+
+
+def _client_entry(message: Message, phase: str) -> dict[str, Any]:
+    entry: dict[str, Any] = {"phase": phase, "node_id": message.metadata.src_node_id}
+    for record in message.content.config_records.values():
+        entry.update({k: v for k, v in record.items() if k != "keys"})
+    for record in message.content.metric_records.values():
+        entry.update(dict(record))
+    return entry
+
+
+def _failure(message: Message) -> str:
+    return f"node {message.metadata.src_node_id}: {message.error.reason}"

@@ -1,0 +1,1 @@
+"""Neural-network building blocks: attention, tokenizers and the multi-modal model."""

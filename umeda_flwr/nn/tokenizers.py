@@ -1,0 +1,136 @@
+"""Per-modality tokenizers: each sensor stream becomes a set of ``d_model`` tokens.
+
+The tokenizers are the "discretization" layer of the paper (Sec. Method, Overview):
+Wi-Fi CSI, point clouds and depth images live in different spaces, and each is mapped
+to a token sequence with a boolean mask so one SGLT encoder can read any mix of them.
+A Wi-Fi-only client never runs (and so never trains) the LiDAR tokenizer.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from umeda_flwr.data.types import POINT_CHANNELS
+
+# Scales that bring raw sensor units to O(1) before the first linear layer.
+_POINT_SCALE = {
+    "lidar": (4.0, 4.0, 2.0),
+    "mmwave": (4.0, 4.0, 2.0, 2.0, 1.0),
+}
+
+
+class CsiTokenizer(nn.Module):
+    """Wi-Fi CSI amplitude ``(B, antennas, subcarriers, packets)`` to subcarrier-band tokens.
+
+    Each token is a band of ``band`` adjacent subcarriers over all antennas and packets,
+    so a token sees the frequency-selective fading that the body's multipath causes.
+    Amplitudes are standardized per sample: gain (AGC) differs from packet to packet and
+    box to box, the shape of the spectrum is what carries the person.
+    """
+
+    def __init__(
+        self,
+        d_model: int,
+        *,
+        antennas: int = 3,
+        subcarriers: int = 114,
+        packets: int = 10,
+        band: int = 6,
+    ) -> None:
+        super().__init__()
+        if subcarriers % band:
+            raise ValueError(f"subcarriers={subcarriers} is not a multiple of band={band}")
+        self.band = band
+        self.num_tokens = subcarriers // band
+        self.proj = nn.Linear(antennas * band * packets, d_model)
+        self.position = nn.Parameter(torch.zeros(self.num_tokens, d_model))
+        nn.init.normal_(self.position, std=0.02)
+
+    def forward(self, csi: Tensor) -> tuple[Tensor, Tensor]:
+        """Return tokens ``(B, T, d)`` and an all-true mask ``(B, T)``."""
+        b, a, s, p = csi.shape
+        mean = csi.mean(dim=(1, 2, 3), keepdim=True)
+        std = csi.std(dim=(1, 2, 3), keepdim=True).clamp_min(1e-6)
+        x = (csi - mean) / std
+        # (B, A, S, P) -> (B, T, A * band * P): one token per subcarrier band.
+        x = x.reshape(b, a, self.num_tokens, self.band, p).permute(0, 2, 1, 3, 4)
+        tokens = self.proj(x.reshape(b, self.num_tokens, -1)) + self.position
+        return tokens, torch.ones(b, self.num_tokens, dtype=torch.bool, device=csi.device)
+
+
+class PointTokenizer(nn.Module):
+    """A padded point cloud ``(B, P, C)`` with mask ``(B, P)`` to one token per point group.
+
+    A shared point-wise MLP (PointNet's first stage) embeds every point; consecutive
+    groups of ``group`` points are then max-pooled into one token (PointNet's symmetric
+    pooling, so a group is an unordered set). The weights do not depend on the number of
+    points: a 64-point and a 512-point LiDAR share them, and the token count follows the
+    client's resolution (8 vs 64 tokens at ``group=8``). ``group=1`` is one token per point.
+    """
+
+    def __init__(self, d_model: int, *, modality: str, group: int = 8) -> None:
+        super().__init__()
+        if group < 1:
+            raise ValueError(f"point group size must be >= 1, got {group}")
+        channels = POINT_CHANNELS[modality]
+        self.group = group
+        self.register_buffer(
+            "scale", torch.tensor(_POINT_SCALE[modality], dtype=torch.float32), persistent=False
+        )
+        self.mlp = nn.Sequential(
+            nn.Linear(channels, d_model), nn.GELU(), nn.Linear(d_model, d_model)
+        )
+        self.pool_proj = nn.Linear(d_model, d_model)
+
+    def forward(self, points: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        """Return tokens ``(B, ceil(P / group), d)`` (zero for empty groups) and their mask."""
+        b, p, _ = points.shape
+        g = self.group
+        pad = (-p) % g
+        if pad:
+            points = torch.cat([points, points.new_zeros(b, pad, points.shape[-1])], dim=1)
+            mask = torch.cat([mask, mask.new_zeros(b, pad)], dim=1)
+        features = self.mlp(points / self.scale)
+        features = features.reshape(b, -1, g, features.shape[-1])
+        point_mask = mask.reshape(b, -1, g, 1)
+        pooled = features.masked_fill(~point_mask, float("-inf")).amax(dim=2)
+        group_mask = point_mask.any(dim=2)
+        tokens = self.pool_proj(torch.where(group_mask, pooled, torch.zeros_like(pooled)))
+        group_mask = group_mask.squeeze(-1)
+        return tokens * group_mask.unsqueeze(-1), group_mask
+
+
+class DepthTokenizer(nn.Module):
+    """A depth image ``(B, H, W)`` in metres to non-overlapping patch tokens (ViT-style)."""
+
+    def __init__(self, d_model: int, *, patch: int = 8) -> None:
+        super().__init__()
+        self.patch = patch
+        # Patch pixels plus the patch centre, so the encoder knows where a patch sits.
+        self.proj = nn.Linear(patch * patch + 2, d_model)
+
+    def forward(self, depth: Tensor) -> tuple[Tensor, Tensor]:
+        """Return tokens ``(B, (H/p) (W/p), d)`` and an all-true mask."""
+        b, h, w = depth.shape
+        p = self.patch
+        if h % p or w % p:
+            raise ValueError(f"depth image {h}x{w} is not a multiple of the patch size {p}")
+        gh, gw = h // p, w // p
+        patches = depth.reshape(b, gh, p, gw, p).permute(0, 1, 3, 2, 4).reshape(b, gh * gw, -1)
+        ys = (torch.arange(gh, device=depth.device, dtype=depth.dtype) + 0.5) / gh
+        xs = (torch.arange(gw, device=depth.device, dtype=depth.dtype) + 0.5) / gw
+        centres = torch.stack(torch.meshgrid(ys, xs, indexing="ij"), dim=-1).reshape(1, -1, 2)
+        x = torch.cat([patches / 4.0, centres.expand(b, -1, -1)], dim=-1)
+        return self.proj(x), torch.ones(b, gh * gw, dtype=torch.bool, device=depth.device)
+
+
+def build_tokenizer(modality: str, d_model: int, *, point_group: int = 8) -> nn.Module:
+    """The tokenizer for ``modality``."""
+    if modality == "wifi-csi":
+        return CsiTokenizer(d_model)
+    if modality in POINT_CHANNELS:
+        return PointTokenizer(d_model, modality=modality, group=point_group)
+    if modality == "depth":
+        return DepthTokenizer(d_model)
+    raise ValueError(f"no tokenizer for modality {modality!r}")

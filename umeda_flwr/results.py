@@ -1,0 +1,160 @@
+"""A run's folder: resolved config, per-round results, curves and final weights.
+
+``<output-dir>/<run-name>/`` holds ``config.toml``, ``results.json`` (rewritten after
+every round, so a crash loses at most the round in flight), ``metrics.csv``,
+``curves.png`` and ``model.pt``. A run never reuses an existing folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+import torch
+
+# Columns of metrics.csv, in order; results.json holds everything.
+CSV_COLUMNS = (
+    "round",
+    "mpjpe_mm",
+    "pa_mpjpe_mm",
+    "top1",
+    "loc_rmse_cm",
+    "train_loss",
+    "fed_mpjpe_mm",
+    "fed_top1",
+    "fed_loc_rmse_cm",
+    "bytes_up",
+    "bytes_down",
+    "aggregate_s",
+    "elapsed_s",
+)
+
+
+def create_run_dir(output_dir: str | os.PathLike[str], run_name: str, default_stem: str) -> Path:
+    """Make a new, empty run folder; an existing name gets a ``-2``, ``-3`` ... suffix."""
+    root = Path(output_dir).expanduser()
+    root.mkdir(parents=True, exist_ok=True)
+    stem = run_name or default_stem
+    for i in range(1, 10_000):
+        path = root / (stem if i == 1 else f"{stem}-{i}")
+        try:
+            path.mkdir()
+        except FileExistsError:
+            continue
+        return path.resolve()
+    raise RuntimeError(f"no free run folder for {stem!r} under {root}")
+
+
+class RunRecorder:
+    """Collects what a run produces and writes it to its folder as it goes."""
+
+    def __init__(self, run_dir: Path, config: Mapping[str, Any]) -> None:
+        self.run_dir = run_dir
+        self.config = dict(config)
+        self.rounds: list[dict[str, Any]] = []
+        self.final: dict[str, Any] = {}
+        self.started = time.perf_counter()
+        with open(run_dir / "config.toml", "wb") as f:
+            tomli_w.dump(_nest(self.config), f)
+
+    def elapsed(self) -> float:
+        """Seconds since the run started."""
+        return time.perf_counter() - self.started
+
+    def add_round(self, entry: Mapping[str, Any]) -> None:
+        """Append one round's entry and rewrite results.json and metrics.csv."""
+        self.rounds.append(dict(entry))
+        self._write()
+
+    def finish(self, final: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor]) -> None:
+        """Store the final metrics and weights and draw the curves."""
+        self.final = dict(final)
+        torch.save(dict(state_dict), self.run_dir / "model.pt")
+        self._write()
+        plot_curves(self.rounds, self.run_dir / "curves.png")
+
+    def _write(self) -> None:
+        results = {"config": self.config, "final": self.final, "rounds": self.rounds}
+        _atomic_write(self.run_dir / "results.json", json.dumps(_jsonable(results), indent=2))
+        tmp = self.run_dir / "metrics.csv.tmp"
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+            writer.writeheader()
+            for entry in self.rounds:
+                writer.writerow({k: entry.get(k, "") for k in CSV_COLUMNS})
+        tmp.replace(self.run_dir / "metrics.csv")
+
+
+def plot_curves(rounds: list[dict[str, Any]], path: Path) -> None:
+    """Global MPJPE, top-1, localization RMSE and training loss over rounds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [
+        ("mpjpe_mm", "MPJPE (mm)"),
+        ("top1", "action top-1 (%)"),
+        ("loc_rmse_cm", "localization RMSE (cm)"),
+        ("train_loss", "train loss"),
+    ]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2))
+    for ax, (key, label) in zip(axes, panels, strict=True):
+        points = [(r["round"], r[key]) for r in rounds if _finite(r.get(key))]
+        if points:
+            xs, ys = zip(*points, strict=True)
+            ax.plot(xs, ys, marker="o", label="global held-out" if key != "train_loss" else None)
+        fed_key = {"mpjpe_mm": "fed_mpjpe_mm", "top1": "fed_top1", "loc_rmse_cm": "fed_loc_rmse_cm"}
+        if key in fed_key:
+            fed = [(r["round"], r[fed_key[key]]) for r in rounds if _finite(r.get(fed_key[key]))]
+            if fed:
+                xs, ys = zip(*fed, strict=True)
+                ax.plot(xs, ys, marker="s", linestyle="--", label="clients' held-out")
+            ax.legend(fontsize=7)
+        ax.set_xlabel("round")
+        ax.set_title(label, fontsize=10)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _nest(flat: Mapping[str, Any]) -> dict[str, Any]:
+    """``{"model.gate": v}`` to ``{"model": {"gate": v}}``, as in pyproject's run config."""
+    nested: dict[str, Any] = {}
+    for key, value in flat.items():
+        *tables, leaf = key.split(".")
+        node = nested
+        for table in tables:
+            node = node.setdefault(table, {})
+        node[leaf] = value
+    return nested
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if hasattr(obj, "item"):  # numpy / torch scalars
+        return obj.item()
+    return obj
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)

@@ -1,0 +1,151 @@
+"""ServerApp: build the model and strategy from the run config, run, save the results."""
+
+from __future__ import annotations
+
+import time
+from logging import INFO
+from typing import Any
+
+import torch
+from flwr.app import ArrayRecord, ConfigRecord, Context, MetricRecord
+from flwr.common import log
+from flwr.serverapp import Grid, ServerApp
+
+from strategies import build_strategy
+from umeda_flwr.config import UmedaConfig
+from umeda_flwr.data.partition import load_client_data, load_global_test
+from umeda_flwr.data.synthetic import ACTIONS
+from umeda_flwr.data.types import SensingData
+from umeda_flwr.metering import MeteredGrid, RoundLog, instrument
+from umeda_flwr.nn.model import ModelOutput, build_model, feature_seed
+from umeda_flwr.results import RunRecorder, create_run_dir
+from umeda_flwr.training import (
+    mean_predictor_metrics,
+    predict,
+    task_metrics,
+    to_tensors,
+)
+
+app = ServerApp()
+GLOBAL_METRICS = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
+
+
+@app.main()
+def main(grid: Grid, context: Context) -> None:
+    """Run ``num-server-rounds`` rounds of the configured strategy and save everything."""
+    cfg = UmedaConfig.from_run_config(context.run_config)
+    strategy = build_strategy(cfg)
+    stem = time.strftime("%Y%m%d-%H%M%S-") + cfg.strategy.replace(":", "-").replace(".", "-")
+    recorder = RunRecorder(create_run_dir(cfg.output_dir, cfg.run_name, stem), cfg.to_run_config())
+    log(INFO, "UMEDA run folder: %s", recorder.run_dir)
+
+    model = build_model(cfg.model, num_actions=len(ACTIONS), seed=cfg.seed)
+    round_log = RoundLog()
+    evaluator = GlobalEvaluator(cfg, recorder, round_log)
+    result = instrument(strategy, round_log).start(
+        grid=MeteredGrid(grid, round_log),
+        initial_arrays=ArrayRecord(model.state_dict()),
+        num_rounds=cfg.num_server_rounds,
+        train_config=ConfigRecord(),
+        evaluate_config=ConfigRecord(),
+        evaluate_fn=evaluator,
+    )
+    num_partitions = len(list(grid.get_node_ids()))
+    final = {
+        **{k: recorder.rounds[-1][k] for k in GLOBAL_METRICS},
+        **{k: v for k, v in recorder.rounds[-1].items() if k.startswith("fed_")},
+        **evaluator.mean_predictor(num_partitions),
+        "rounds": cfg.num_server_rounds,
+        "num_partitions": num_partitions,
+        "wall_s": recorder.elapsed(),
+    }
+    recorder.finish(final, result.arrays.to_torch_state_dict())
+    log(
+        INFO,
+        "UMEDA done in %.1f s: MPJPE %.1f mm (mean predictor %.1f), loc RMSE %.1f cm "
+        "(mean predictor %.1f), top-1 %.1f %%. Results: %s",
+        final["wall_s"],
+        final["mpjpe_mm"],
+        final["mean_predictor_mpjpe_mm"],
+        final["loc_rmse_cm"],
+        final["mean_predictor_loc_rmse_cm"],
+        final["top1"],
+        recorder.run_dir,
+    )
+
+
+class GlobalEvaluator:
+    """Server-side evaluation on the global held-out set; closes each round's record."""
+
+    def __init__(self, cfg: UmedaConfig, recorder: RunRecorder, round_log: RoundLog) -> None:
+        self.cfg = cfg
+        self.recorder = recorder
+        self.round_log = round_log
+        self.groups = load_global_test(cfg.data, seed=cfg.seed)
+        self.test = SensingData.concat([data for _, data in self.groups])
+        self.tensors = [to_tensors(data) for _, data in self.groups]
+        self.model = build_model(cfg.model, num_actions=len(ACTIONS), seed=cfg.seed)
+
+    def __call__(self, server_round: int, arrays: ArrayRecord) -> MetricRecord:
+        """Evaluate ``arrays``, log the round's line and append it to the results."""
+        self.model.load_state_dict(arrays.to_torch_state_dict())
+        self.model.redraw_features(
+            feature_seed(self.cfg.seed, self.cfg.model.feature_redraw, server_round)
+        )
+        scores = self.evaluate()
+        entry: dict[str, Any] = {"round": server_round, **scores, **self.round_log.flush()}
+        entry["elapsed_s"] = self.recorder.elapsed()
+        self.recorder.add_round(entry)
+        log(INFO, "%s", format_round(entry, self.cfg.num_server_rounds))
+        return MetricRecord(scores)
+
+    def evaluate(self) -> dict[str, float]:
+        """Metrics over the whole global set (groups differ in sensors, so run per group)."""
+        outs = [predict(self.model, t) for t in self.tensors]
+        joined = ModelOutput(
+            pose=torch.cat([o.pose for o in outs]),
+            location=torch.cat([o.location for o in outs]),
+            action_logits=torch.cat([o.action_logits for o in outs]),
+        )
+        return task_metrics(joined, to_tensors(_labels_only(self.test)))
+
+    def mean_predictor(self, num_partitions: int) -> dict[str, float]:
+        """The trivial predictor's errors: mean pose and location of all clients' training data."""
+        train = SensingData.concat(
+            [
+                _labels_only(
+                    load_client_data(pid, num_partitions, self.cfg.data, seed=self.cfg.seed).train
+                )
+                for pid in range(num_partitions)
+            ]
+        )
+        return mean_predictor_metrics(train, self.test)
+
+
+def _labels_only(data: SensingData) -> SensingData:
+    return SensingData(
+        inputs={},
+        masks={},
+        present={},
+        pose=data.pose,
+        action=data.action,
+        location=data.location,
+        scene=data.scene,
+        subject=data.subject,
+    )
+
+
+def format_round(entry: dict[str, Any], num_rounds: int) -> str:
+    """One progress line: loss, the three tasks, traffic and aggregation time."""
+    loss = entry.get("train_loss")
+    return (
+        f"[round {entry['round']}/{num_rounds}] "
+        f"train loss {'-' if loss is None else f'{loss:.4f}'} | "
+        f"MPJPE {entry['mpjpe_mm']:.1f} mm (PA {entry['pa_mpjpe_mm']:.1f}) | "
+        f"top-1 {entry['top1']:.1f} % | loc RMSE {entry['loc_rmse_cm']:.1f} cm | "
+        f"up {entry['bytes_up'] / 1e6:.2f} MB down {entry['bytes_down'] / 1e6:.2f} MB | "
+        f"aggregate {entry['aggregate_s'] * 1000:.1f} ms"
+    )
+
+
+__all__ = ["GlobalEvaluator", "app", "format_round", "main"]
