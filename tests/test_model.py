@@ -7,6 +7,7 @@ import torch
 from umeda_flwr.config import ModelConfig
 from umeda_flwr.data.types import MODALITIES
 from umeda_flwr.nn.model import (
+    LOCATION_UNIT_M,
     SensorBatch,
     build_model,
     feature_seed,
@@ -53,7 +54,7 @@ def test_pose_is_placed_at_the_predicted_location():
     batch = _batch()
     with torch.no_grad():
         before = model(batch)
-        model.location_head[-1].bias += torch.tensor([1.0, -2.0])
+        model.location_head[-1].bias += torch.tensor([1.0, -2.0]) / LOCATION_UNIT_M
         after = model(batch)
     shift = after.pose - before.pose
     assert torch.allclose(after.location - before.location, torch.tensor([1.0, -2.0]), atol=1e-5)

@@ -125,12 +125,12 @@ class ModelConfig:
 class UmedaConfig:
     """Everything a run needs, parsed from ``[tool.flwr.app.config]``."""
 
-    num_server_rounds: int = 10
+    num_server_rounds: int = 20
     strategy: str = "fedavg"
     fraction_train: float = 1.0
     fraction_evaluate: float = 1.0
     min_available_nodes: int = 2
-    local_steps: int = 15
+    local_steps: int = 20
     batch_size: int = 32
     lr: float = 1e-3
     weight_decay: float = 1e-4

@@ -1,8 +1,7 @@
 """Local training and evaluation loops, framework-free (no Flower).
 
-One loss for the three tasks: mean squared joint error (m^2), mean squared location
-error (m^2) and the action cross-entropy, the latter down-weighted so the regression
-targets dominate early training. Batches are drawn with replacement-free shuffles from
+One loss for the three tasks: squared location error (m^2), squared root-relative joint
+error (m^2, up-weighted) and the action cross-entropy. Batches follow shuffles drawn from
 an explicit generator, so a client's local run is reproducible from its seed.
 """
 
@@ -19,7 +18,10 @@ from umeda_flwr import metrics
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.nn.model import ModelOutput, SensorBatch, UmedaModel
 
-ACTION_LOSS_WEIGHT = 0.1
+# Root-relative joint errors are a few cm while location errors start at metres; without
+# the weight the pose head would learn the person's position and never the posture.
+RELATIVE_POSE_WEIGHT = 10.0
+ACTION_LOSS_WEIGHT = 1.0
 
 
 @dataclass
@@ -64,11 +66,24 @@ def to_tensors(data: SensingData, device: str | torch.device = "cpu") -> TensorD
 
 
 def task_loss(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) -> Tensor:
-    """Joint loss of the three tasks (see module docstring)."""
-    pose_loss = ((out.pose - pose) ** 2).sum(-1).mean()
+    """Joint loss of the three tasks: location, root-relative pose, action (see module doc).
+
+    The absolute pose is the relative pose placed at the location, so the two regression
+    terms together bound the absolute joint error.
+    """
     location_loss = ((out.location - location) ** 2).sum(-1).mean()
+    relative_loss = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
     action_loss = F.cross_entropy(out.action_logits, action)
-    return pose_loss + location_loss + ACTION_LOSS_WEIGHT * action_loss
+    return (
+        location_loss
+        + RELATIVE_POSE_WEIGHT * relative_loss.sum(-1).mean()
+        + ACTION_LOSS_WEIGHT * action_loss
+    )
+
+
+def _root_relative(pose: Tensor, location: Tensor) -> Tensor:
+    offset = torch.cat([location, torch.zeros_like(location[:, :1])], dim=-1)
+    return pose - offset.unsqueeze(1)
 
 
 @dataclass

@@ -87,6 +87,8 @@ ANKLE_HEIGHT_RATIO = 0.039
 
 #: Wi-Fi packets per frame and their rate (MM-Fi: 10 packets at 100 Hz per 10 Hz frame).
 PACKETS = 10
+# People perform actions facing the sensors (MM-Fi protocol), not in a random direction.
+HEADING_SPREAD_RAD = np.deg2rad(30.0)
 PACKET_RATE_HZ = 100.0
 _VELOCITY_DT = 0.005  # central-difference step for joint velocities (s)
 
@@ -588,6 +590,13 @@ def _render(
     return render_depth(pose, room, sensors.depth_shape), None
 
 
+def _face_the_rig(positions: np.ndarray, room: Scene, rng: np.random.Generator) -> np.ndarray:
+    """Headings toward the LiDAR/radar rig with a von Mises spread of about HEADING_SPREAD_RAD."""
+    rig = np.asarray(room.lidar_pos[:2])
+    toward = np.arctan2(rig[1] - positions[:, 1], rig[0] - positions[:, 0])
+    return toward + rng.vonmises(0.0, 1.0 / HEADING_SPREAD_RAD**2, len(positions))
+
+
 def simulate(
     actions: np.ndarray,
     subjects: np.ndarray,
@@ -600,8 +609,9 @@ def simulate(
     """Simulate one multi-modal observation per (action, subject) pair.
 
     Each sample is subject ``make_subject(subjects[i], seed=subject_seed)`` performing
-    ``actions[i]`` at a uniform position in the scene's walkable area, with a uniform
-    heading and action phase.
+    ``actions[i]`` at a uniform position in the scene's walkable area, facing the sensor
+    rig give or take :data:`HEADING_SPREAD_RAD` (as MM-Fi's subjects face the sensor
+    platform), at a uniform action phase.
 
     Parameters
     ----------
@@ -636,7 +646,7 @@ def simulate(
     ids, index = np.unique(subjects, return_inverse=True)
     table = [make_subject(int(i), seed=subject_seed) for i in ids]
     positions = rng.uniform(room.walk_min, room.walk_max, (n, 2))
-    headings = rng.uniform(0.0, 2 * np.pi, n)
+    headings = _face_the_rig(positions, room, rng)
     phases = rng.uniform(0.0, 2 * np.pi, n)
     streams = dict(zip(MODALITIES, rng.integers(0, 2**63 - 1, len(MODALITIES)), strict=True))
 

@@ -27,6 +27,9 @@ from umeda_flwr.nn.attention import MultiHeadAttention
 from umeda_flwr.nn.tokenizers import build_tokenizer
 
 KERNEL_SUFFIX = ".attn.value.weight"
+# The location head predicts in units of this many metres: rooms are metres wide, and an
+# O(1) output scale lets AdamW reach the far side of a room in a few hundred steps.
+LOCATION_UNIT_M = 4.0
 
 
 @dataclass
@@ -126,7 +129,7 @@ class UmedaModel(nn.Module):
         weights = mask.unsqueeze(-1).to(x.dtype)
         pooled = (x * weights).sum(1) / weights.sum(1)
         features = torch.cat([x[:, 0], pooled], dim=-1)
-        location = self.location_head(features)
+        location = LOCATION_UNIT_M * self.location_head(features)
         relative = self.pose_head(features).reshape(b, NUM_JOINTS, 3)
         offset = torch.cat([location, torch.zeros_like(location[:, :1])], dim=-1)
         return ModelOutput(
