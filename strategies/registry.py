@@ -13,7 +13,12 @@ from collections.abc import Callable
 
 from flwr.serverapp.strategy import FedAvg, Strategy
 
+from strategies.umeda import UmedaStrategy
 from umeda_flwr.config import ConfigError, UmedaConfig
+from umeda_flwr.data.synthetic import ACTIONS
+from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
+from umeda_flwr.diffusion.sde import VESDE
+from umeda_flwr.nn.model import build_model, kernel_keys
 
 StrategyFactory = Callable[[UmedaConfig], Strategy]
 STRATEGIES: dict[str, StrategyFactory] = {}
@@ -34,6 +39,33 @@ def register(name: str) -> Callable[[StrategyFactory], StrategyFactory]:
 @register("fedavg")
 def _fedavg(cfg: UmedaConfig) -> Strategy:
     return FedAvg(**sampling_kwargs(cfg))
+
+
+@register("umeda")
+def _umeda(cfg: UmedaConfig) -> Strategy:
+    keys = kernel_keys(build_model(cfg.model, num_actions=len(ACTIONS)).state_dict())
+    diff = cfg.diffusion
+    aggregator = DiffGNOAggregator(
+        len(keys) * diff.rank**2,
+        width=diff.width,
+        finetune_steps=diff.finetune_steps,
+        lr=diff.lr,
+        consensus=diff.consensus,
+        num_samples=diff.num_samples,
+        denoise_t=diff.denoise_t,
+        steps=diff.steps,
+        sde=VESDE(diff.sigma_min, diff.sigma_max),
+        seed=cfg.seed,
+    )
+    return UmedaStrategy(
+        kernel_keys=keys,
+        kernel_aggregation=cfg.aggregation.kernel,
+        rank=diff.rank,
+        eta_s=cfg.aggregation.eta_s,
+        residual=cfg.aggregation.residual,
+        aggregator=aggregator,
+        **sampling_kwargs(cfg),
+    )
 
 
 def sampling_kwargs(cfg: UmedaConfig) -> dict[str, float | int]:

@@ -15,9 +15,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from umeda_flwr.aggregation import KERNEL_AGGREGATIONS, RESIDUALS
+from umeda_flwr.diffusion.diffgno import CONSENSUS
 from umeda_flwr.nn.attention import ATTENTION_KINDS, GATE_MODES
+from umeda_flwr.privacy.accounting import CALIBRATIONS
+from umeda_flwr.privacy.spdp import MECHANISMS, SCOPES
 
 CLIENT_TYPES = ("A", "B", "C")
+
 FEATURE_REDRAW = ("fixed", "per-round")
 DATASETS = ("synthetic",)
 
@@ -122,11 +127,114 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
+class AggregationConfig:
+    """How UmedaStrategy updates the kernel blocks (run-config prefix ``aggregation.``)."""
+
+    kernel: str = "diffgno"
+    eta_s: float = 1.0
+    residual: str = "fedavg"
+
+    def __post_init__(self) -> None:
+        _check(
+            self.kernel in KERNEL_AGGREGATIONS,
+            "aggregation.kernel",
+            f"must be one of {KERNEL_AGGREGATIONS}, got {self.kernel!r}",
+        )
+        _check(self.eta_s > 0.0, "aggregation.eta-s", "must be > 0")
+        _check(
+            self.residual in RESIDUALS,
+            "aggregation.residual",
+            f"must be one of {RESIDUALS}, got {self.residual!r}",
+        )
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """Diff-GNO's spectral projection and score model (run-config prefix ``diffusion.``)."""
+
+    rank: int = 8
+    sigma_min: float = 0.01
+    sigma_max: float = 50.0
+    steps: int = 50
+    width: int = 512
+    finetune_steps: int = 20
+    lr: float = 1e-3
+    consensus: str = "mean-of-samples"
+    num_samples: int = 16
+    denoise_t: float = 0.3
+
+    def __post_init__(self) -> None:
+        _check(self.rank >= 1, "diffusion.rank", "must be >= 1")
+        _check(self.sigma_min > 0.0, "diffusion.sigma-min", "must be > 0")
+        _check(
+            self.sigma_max > self.sigma_min,
+            "diffusion.sigma-max",
+            f"must be > diffusion.sigma-min={self.sigma_min}",
+        )
+        _check(self.steps >= 1, "diffusion.steps", "must be >= 1")
+        _check(self.width >= 1, "diffusion.width", "must be >= 1")
+        _check(self.finetune_steps >= 0, "diffusion.finetune-steps", "must be >= 0")
+        _check(self.lr > 0.0, "diffusion.lr", "must be > 0")
+        _check(
+            self.consensus in CONSENSUS,
+            "diffusion.consensus",
+            f"must be one of {CONSENSUS}, got {self.consensus!r}",
+        )
+        _check(self.num_samples >= 1, "diffusion.num-samples", "must be >= 1")
+        _check(0.0 < self.denoise_t <= 1.0, "diffusion.denoise-t", "must be in (0, 1]")
+
+
+@dataclass(frozen=True)
+class PrivacyConfig:
+    """Client-side differential privacy of the upload (run-config prefix ``privacy.``)."""
+
+    mechanism: str = "none"
+    epsilon: float = 2.0
+    delta: float = 1e-5
+    clip: float = 1.0
+    kappa: float = 4.0
+    rank: int = 8
+    scope: str = "all"
+    calibration: str = "per-round"
+    test_seed: int = -1
+
+    def __post_init__(self) -> None:
+        _check(
+            self.mechanism in MECHANISMS,
+            "privacy.mechanism",
+            f"must be one of {MECHANISMS}, got {self.mechanism!r}",
+        )
+        _check(self.epsilon > 0.0, "privacy.epsilon", f"must be > 0, got {self.epsilon}")
+        _check(0.0 < self.delta < 1.0, "privacy.delta", f"must be in (0, 1), got {self.delta}")
+        _check(self.clip > 0.0, "privacy.clip", f"must be > 0, got {self.clip}")
+        _check(self.kappa >= 1.0, "privacy.kappa", f"must be >= 1, got {self.kappa}")
+        _check(self.rank >= 1, "privacy.rank", f"must be >= 1, got {self.rank}")
+        _check(
+            self.scope in SCOPES, "privacy.scope", f"must be one of {SCOPES}, got {self.scope!r}"
+        )
+        _check(
+            self.calibration in CALIBRATIONS,
+            "privacy.calibration",
+            f"must be one of {CALIBRATIONS}, got {self.calibration!r}",
+        )
+        _check(
+            self.test_seed >= -1,
+            "privacy.test-seed",
+            "must be -1 (noise from the OS's cryptographic source) or a seed >= 0",
+        )
+
+    @property
+    def seed(self) -> int | None:
+        """The reproducible test seed, or None for cryptographically seeded noise."""
+        return None if self.test_seed < 0 else self.test_seed
+
+
+@dataclass(frozen=True)
 class UmedaConfig:
     """Everything a run needs, parsed from ``[tool.flwr.app.config]``."""
 
     num_server_rounds: int = 20
-    strategy: str = "fedavg"
+    strategy: str = "umeda"
     fraction_train: float = 1.0
     fraction_evaluate: float = 1.0
     min_available_nodes: int = 2
@@ -140,6 +248,9 @@ class UmedaConfig:
     dataset: str = "synthetic"
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    aggregation: AggregationConfig = field(default_factory=AggregationConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    privacy: PrivacyConfig = field(default_factory=PrivacyConfig)
 
     def __post_init__(self) -> None:
         _check(self.num_server_rounds >= 1, "num-server-rounds", "must be >= 1")
@@ -162,6 +273,16 @@ class UmedaConfig:
             self.dataset in DATASETS,
             "dataset",
             f"must be one of {DATASETS}, got {self.dataset!r}",
+        )
+        _check(
+            self.diffusion.rank <= self.model.d_model,
+            "diffusion.rank",
+            f"{self.diffusion.rank} exceeds the kernel size model.d-model={self.model.d_model}",
+        )
+        _check(
+            self.privacy.rank <= self.model.d_model,
+            "privacy.rank",
+            f"{self.privacy.rank} exceeds the kernel size model.d-model={self.model.d_model}",
         )
 
     @classmethod
@@ -240,6 +361,9 @@ def _flatten(obj: Any, prefix: str) -> dict[str, Any]:
 
 
 __all__ = [
+    "AggregationConfig",
+    "DiffusionConfig",
+    "PrivacyConfig",
     "ConfigError",
     "DataConfig",
     "ModelConfig",

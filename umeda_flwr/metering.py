@@ -37,7 +37,10 @@ class RoundLog:
 
     def flush(self) -> dict[str, Any]:
         """Hand over the round's observations as a flat dict and start a new round."""
+        spent = [c["epsilon"] for c in self.clients if c["phase"] == "train" and "epsilon" in c]
         out = {
+            # The worst client's cumulative epsilon (each client accounts its own releases).
+            "epsilon": max(spent) if spent else None,
             "bytes_up": self.bytes_up,
             "bytes_down": self.bytes_down,
             "aggregate_s": self.aggregate_s,

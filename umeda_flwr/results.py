@@ -33,6 +33,7 @@ CSV_COLUMNS = (
     "bytes_up",
     "bytes_down",
     "aggregate_s",
+    "epsilon",
     "elapsed_s",
 )
 

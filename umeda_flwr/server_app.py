@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from logging import INFO
+from logging import INFO, WARNING
 from typing import Any
 
 import torch
@@ -18,6 +18,8 @@ from umeda_flwr.data.synthetic import ACTIONS
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.metering import MeteredGrid, RoundLog, instrument
 from umeda_flwr.nn.model import ModelOutput, build_model, feature_seed
+from umeda_flwr.privacy.accounting import calibrate, planned_releases
+from umeda_flwr.privacy.spdp import scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
 from umeda_flwr.training import (
     mean_predictor_metrics,
@@ -38,6 +40,7 @@ def main(grid: Grid, context: Context) -> None:
     stem = time.strftime("%Y%m%d-%H%M%S-") + cfg.strategy.replace(":", "-").replace(".", "-")
     recorder = RunRecorder(create_run_dir(cfg.output_dir, cfg.run_name, stem), cfg.to_run_config())
     log(INFO, "UMEDA run folder: %s", recorder.run_dir)
+    log_privacy(cfg)
 
     model = build_model(cfg.model, num_actions=len(ACTIONS), seed=cfg.seed)
     round_log = RoundLog()
@@ -72,6 +75,35 @@ def main(grid: Grid, context: Context) -> None:
         final["top1"],
         recorder.run_dir,
     )
+
+
+def log_privacy(cfg: UmedaConfig) -> None:
+    """Say what the clients' DP noise guarantees, before round 1."""
+    p = cfg.privacy
+    if p.mechanism == "none":
+        log(WARNING, "privacy.mechanism='none': client updates are uploaded without DP")
+        return
+    calibration = calibrate(
+        epsilon=p.epsilon,
+        delta=p.delta,
+        clip=p.clip,
+        calibration=p.calibration,
+        releases=planned_releases(
+            num_rounds=cfg.num_server_rounds, fraction_train=cfg.fraction_train
+        ),
+    )
+    log(INFO, "Privacy (%s, scope %s): %s", p.mechanism, p.scope, calibration.summary())
+    log(
+        INFO,
+        "\tsigma_sig %.4g (noise multiplier %.4g); the paper's formula gives %.4g%s",
+        calibration.sigma_sig,
+        calibration.noise_multiplier,
+        calibration.paper_sigma,
+        "" if p.epsilon < 1 else ", which is not a valid bound for epsilon >= 1",
+    )
+    warning = scope_warning(p.scope)
+    if warning:
+        log(WARNING, "%s", warning)
 
 
 class GlobalEvaluator:
@@ -145,6 +177,11 @@ def format_round(entry: dict[str, Any], num_rounds: int) -> str:
         f"top-1 {entry['top1']:.1f} % | loc RMSE {entry['loc_rmse_cm']:.1f} cm | "
         f"up {entry['bytes_up'] / 1e6:.2f} MB down {entry['bytes_down'] / 1e6:.2f} MB | "
         f"aggregate {entry['aggregate_s'] * 1000:.1f} ms"
+        + (
+            ""
+            if entry.get("epsilon") is None
+            else f" | epsilon {entry['epsilon']:.2f} (worst client, cumulative)"
+        )
     )
 
 

@@ -1,0 +1,165 @@
+"""UmedaStrategy: Diff-GNO for the SGLT kernel blocks, modality-aware FedAvg for the rest.
+
+A thin Flower layer over :mod:`umeda_flwr.aggregation`: it subclasses Flower's FedAvg and
+overrides ``configure_train`` (to remember the global model the replies are deltas
+against) and ``aggregate_train``; sampling, evaluation and the ``start()`` loop are
+Flower's own.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Sequence
+from logging import INFO
+from typing import Any
+
+import numpy as np
+from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord
+from flwr.common import log
+from flwr.serverapp import Grid
+from flwr.serverapp.strategy import FedAvg
+
+from umeda_flwr.aggregation import (
+    KERNEL_AGGREGATIONS,
+    RESIDUALS,
+    aggregate_kernels,
+    modality_aware_average,
+)
+from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
+
+TRAINED_RECORD = "trained"
+
+
+class UmedaStrategy(FedAvg):
+    """UMEDA's server: Diff-GNO on ``kernel_keys``, modality-aware FedAvg elsewhere.
+
+    Parameters
+    ----------
+    kernel_keys
+        State keys of the kernel blocks ``theta_M`` (one ``d x d`` per SGLT layer).
+    kernel_aggregation
+        ``"diffgno"`` (the paper) or ``"fedavg"`` (the "w/o Diff-GNO" ablation: kernels
+        are averaged like every other key).
+    rank
+        Rank ``r`` of the spectral projection; each client's state has
+        ``len(kernel_keys) * r**2`` coordinates.
+    eta_s
+        Server step size on the kernel consensus.
+    residual
+        ``"drop"`` keeps only the in-subspace consensus (the paper), ``"fedavg"`` adds the
+        weighted mean of the out-of-subspace part of the updates.
+    aggregator
+        The Diff-GNO aggregator (kept across rounds); built with defaults if None.
+    **fedavg_kwargs
+        Sampling and record-key arguments of :class:`flwr.serverapp.strategy.FedAvg`.
+
+    """
+
+    def __init__(
+        self,
+        *,
+        kernel_keys: Sequence[str],
+        kernel_aggregation: str = "diffgno",
+        rank: int = 8,
+        eta_s: float = 1.0,
+        residual: str = "drop",
+        aggregator: DiffGNOAggregator | None = None,
+        **fedavg_kwargs: Any,
+    ) -> None:
+        super().__init__(**fedavg_kwargs)
+        if kernel_aggregation not in KERNEL_AGGREGATIONS:
+            raise ValueError(
+                f"kernel_aggregation must be one of {KERNEL_AGGREGATIONS}, "
+                f"got {kernel_aggregation!r}"
+            )
+        if residual not in RESIDUALS:
+            raise ValueError(f"residual must be one of {RESIDUALS}, got {residual!r}")
+        if rank < 1:
+            raise ValueError(f"rank must be >= 1, got {rank}")
+        if eta_s <= 0:
+            raise ValueError(f"eta_s must be > 0, got {eta_s}")
+        if not kernel_keys:
+            raise ValueError("kernel_keys is empty: the model has no SGLT kernel block")
+        self.kernel_keys = list(kernel_keys)
+        self.kernel_aggregation = kernel_aggregation
+        self.rank = rank
+        self.eta_s = eta_s
+        self.residual = residual
+        self.aggregator = aggregator or DiffGNOAggregator(len(self.kernel_keys) * rank * rank)
+        self._global: dict[str, np.ndarray] | None = None
+        self.last_kernel_report: dict[str, float] = {}
+
+    def summary(self) -> None:
+        """Log the strategy's settings, Flower style."""
+        log(INFO, "\t├──> UMEDA kernel aggregation:")
+        log(INFO, "\t│\t├── Kernel blocks: %s", ", ".join(self.kernel_keys))
+        log(
+            INFO,
+            "\t│\t├── Method: %s | rank %d | eta_s %.3g",
+            self.kernel_aggregation,
+            self.rank,
+            self.eta_s,
+        )
+        if self.kernel_aggregation == "diffgno":
+            log(INFO, "\t│\t├── Diff-GNO: %r", self.aggregator)
+        log(INFO, "\t│\t└── Residual: %s", self.residual)
+        log(INFO, "\t├──> Other keys: modality-aware FedAvg (weighted by examples)")
+        super().summary()
+
+    def configure_train(
+        self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
+    ) -> Iterable[Message]:
+        """Remember the global model, then sample and configure like FedAvg."""
+        self._global = {k: v.numpy() for k, v in arrays.items()}
+        missing = [k for k in self.kernel_keys if k not in self._global]
+        if missing:
+            raise ValueError(f"global model lacks kernel blocks {missing}")
+        return super().configure_train(server_round, arrays, config, grid)
+
+    def aggregate_train(
+        self, server_round: int, replies: Iterable[Message]
+    ) -> tuple[ArrayRecord | None, MetricRecord | None]:
+        """Modality-aware FedAvg for all keys, then Diff-GNO for the kernel blocks."""
+        valid, _ = self._check_and_log_replies(replies, is_train=True)
+        if not valid:
+            return None, None
+        if self._global is None:
+            raise RuntimeError("aggregate_train called before configure_train")
+        contents = [m.content for m in valid]
+        states = [{k: v.numpy() for k, v in c[self.arrayrecord_key].items()} for c in contents]
+        trained = [self._trained_keys(c, states[i]) for i, c in enumerate(contents)]
+        weights = [
+            float(c.metric_records[next(iter(c.metric_records))][self.weighted_by_key])
+            for c in contents
+        ]
+        other = [k for k in self._global if k not in set(self.kernel_keys)]
+        keys = other if self.kernel_aggregation == "diffgno" else list(self._global)
+        new = modality_aware_average(self._global, states, trained, weights, keys=keys)
+        if self.kernel_aggregation == "diffgno":
+            start = time.perf_counter()
+            kernels, report = aggregate_kernels(
+                {k: self._global[k] for k in self.kernel_keys},
+                [{k: s[k] for k in self.kernel_keys} for s in states],
+                weights,
+                aggregator=self.aggregator,
+                rank=self.rank,
+                eta_s=self.eta_s,
+                residual=self.residual,
+            )
+            new.update(kernels)
+            self.last_kernel_report = {
+                "diffgno_s": time.perf_counter() - start,
+                "state_dim": report.state_dim,
+                "consensus_norm": report.consensus_norm,
+                "residual_norm": report.residual_norm,
+            }
+        arrays = ArrayRecord({k: Array(np.ascontiguousarray(new[k])) for k in self._global})
+        metrics = self.train_metrics_aggr_fn(contents, self.weighted_by_key)
+        return arrays, metrics
+
+    @staticmethod
+    def _trained_keys(content: Any, state: dict[str, np.ndarray]) -> set[str]:
+        # A stock client that does not say what it trained is taken to have trained all.
+        if TRAINED_RECORD in content.config_records:
+            return set(content.config_records[TRAINED_RECORD].get("keys", list(state)))
+        return set(state)

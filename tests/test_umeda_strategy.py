@@ -1,0 +1,211 @@
+"""UmedaStrategy with mock reply messages (no simulation), Flower-test style."""
+
+import numpy as np
+import pytest
+from flwr.app import (
+    Array,
+    ArrayRecord,
+    ConfigRecord,
+    Message,
+    MessageType,
+    Metadata,
+    MetricRecord,
+    RecordDict,
+)
+
+from strategies.umeda import UmedaStrategy
+from umeda_flwr.aggregation import aggregate_kernels, modality_aware_average
+from umeda_flwr.diffusion.diffgno import DiffGNOAggregator, project, singular_bases
+
+D = 6
+KERNELS = ["layers.0.attn.value.weight", "layers.1.attn.value.weight"]
+
+
+def _global(seed=0):
+    rng = np.random.default_rng(seed)
+    return {
+        KERNELS[0]: rng.normal(size=(D, D)).astype(np.float32),
+        KERNELS[1]: rng.normal(size=(D, D)).astype(np.float32),
+        "tokenizers.lidar.w": rng.normal(size=(3,)).astype(np.float32),
+        "tokenizers.wifi-csi.w": rng.normal(size=(4,)).astype(np.float32),
+        "head.b": rng.normal(size=(2,)).astype(np.float32),
+    }
+
+
+def _reply(state, trained, num_examples, node_id):
+    content = RecordDict(
+        {
+            "arrays": ArrayRecord({k: Array(np.ascontiguousarray(v)) for k, v in state.items()}),
+            "metrics": MetricRecord({"train-loss": 1.0, "num-examples": num_examples}),
+            "trained": ConfigRecord({"keys": sorted(trained)}),
+        }
+    )
+    metadata = Metadata(
+        run_id=1,
+        message_id=f"m{node_id}",
+        src_node_id=node_id,
+        dst_node_id=0,
+        reply_to_message_id="",
+        group_id="1",
+        created_at=0.0,
+        ttl=60.0,
+        message_type=MessageType.TRAIN,
+    )
+    return Message(content=content, metadata=metadata)
+
+
+def _strategy(**kw):
+    rank = kw.pop("rank", 2)
+    agg = DiffGNOAggregator(len(KERNELS) * rank * rank, width=64, finetune_steps=5, seed=0)
+    s = UmedaStrategy(kernel_keys=KERNELS, rank=rank, aggregator=agg, **kw)
+    s._global = _global()
+    return s
+
+
+def test_modality_aware_average_is_exact_and_untrained_keys_stay():
+    # Prepare
+    g = _global()
+    a = {k: v + 1.0 for k, v in g.items()}
+    b = {k: v + 4.0 for k, v in g.items()}
+    trained = [
+        set(g) - {"tokenizers.wifi-csi.w"},
+        set(g) - {"tokenizers.lidar.w", "tokenizers.wifi-csi.w"},
+    ]
+    # Execute
+    out = modality_aware_average(g, [a, b], trained, [1.0, 3.0])
+    # Assert: weighted by examples over the clients that trained the key ...
+    np.testing.assert_allclose(out["head.b"], g["head.b"] + (1 * 1 + 3 * 4) / 4, rtol=1e-6)
+    # ... only client a trained the LiDAR tokenizer, nobody the Wi-Fi one.
+    np.testing.assert_allclose(out["tokenizers.lidar.w"], a["tokenizers.lidar.w"], rtol=1e-6)
+    np.testing.assert_array_equal(out["tokenizers.wifi-csi.w"], g["tokenizers.wifi-csi.w"])
+
+
+def test_aggregate_train_with_fedavg_kernels_matches_modality_aware_mean():
+    # Prepare
+    s = _strategy(kernel_aggregation="fedavg")
+    g = _global()
+    a = {k: v + 1.0 for k, v in g.items()}
+    b = {k: v + 2.0 for k, v in g.items()}
+    replies = [
+        _reply(a, set(g) - {"tokenizers.wifi-csi.w"}, 10, 1),
+        _reply(b, set(g) - {"tokenizers.wifi-csi.w"}, 30, 2),
+    ]
+    # Execute
+    arrays, metrics = s.aggregate_train(1, replies)
+    # Assert
+    out = {k: v.numpy() for k, v in arrays.items()}
+    np.testing.assert_allclose(out[KERNELS[0]], g[KERNELS[0]] + 1.75, rtol=1e-5)
+    np.testing.assert_array_equal(out["tokenizers.wifi-csi.w"], g["tokenizers.wifi-csi.w"])
+    assert metrics["train-loss"] == pytest.approx(1.0)
+
+
+def test_diffgno_consensus_lands_near_the_centre_of_the_clients():
+    # Prepare: 12 clients whose kernel updates are centre + small noise, inside the subspace.
+    rng = np.random.default_rng(1)
+    g = _global()
+    rank = 2
+    centre = {}
+    for k in KERNELS:
+        U, W = (t.numpy() for t in singular_bases(__import__("torch").as_tensor(g[k]), rank))
+        centre[k] = U @ rng.normal(size=(rank, rank)) @ W.T
+    clients = []
+    for _ in range(12):
+        state = {k: v.copy() for k, v in g.items()}
+        for k in KERNELS:
+            U, W = (t.numpy() for t in singular_bases(__import__("torch").as_tensor(g[k]), rank))
+            state[k] = g[k] + centre[k] + 0.05 * U @ rng.normal(size=(rank, rank)) @ W.T
+        clients.append(state)
+    agg = DiffGNOAggregator(len(KERNELS) * rank * rank, width=64, finetune_steps=20, seed=0)
+    # Execute
+    out, report = aggregate_kernels(
+        {k: g[k] for k in KERNELS},
+        [{k: c[k] for k in KERNELS} for c in clients],
+        [1.0] * 12,
+        aggregator=agg,
+        rank=rank,
+        residual="drop",
+    )
+    # Assert: near the centre, much closer than the clients' spread around it.
+    for k in KERNELS:
+        err = np.linalg.norm(out[k] - g[k] - centre[k])
+        spread = np.mean([np.linalg.norm(c[k] - g[k] - centre[k]) for c in clients])
+        assert err < spread, (k, err, spread)
+    assert report.state_dim == len(KERNELS) * rank * rank
+
+
+def test_layers_never_mix():
+    # Prepare: only layer 1's kernel moves; layer 0's consensus must stay put.
+    torch = __import__("torch")
+    g = _global()
+    rank = 2
+    clients = []
+    rng = np.random.default_rng(2)
+    U, W = (t.numpy() for t in singular_bases(torch.as_tensor(g[KERNELS[1]]), rank))
+    for _ in range(6):
+        c = {k: g[k].copy() for k in KERNELS}
+        c[KERNELS[1]] = (
+            g[KERNELS[1]] + U @ (np.eye(rank) + 0.01 * rng.normal(size=(rank, rank))) @ W.T
+        )
+        clients.append(c)
+    agg = DiffGNOAggregator(
+        len(KERNELS) * rank * rank, width=64, finetune_steps=5, seed=0, consensus="denoise-mean"
+    )
+    # Execute
+    out, _ = aggregate_kernels(
+        {k: g[k] for k in KERNELS}, clients, [1.0] * 6, aggregator=agg, rank=rank
+    )
+    # Assert
+    np.testing.assert_allclose(out[KERNELS[0]], g[KERNELS[0]], atol=1e-4)
+    moved = project(
+        torch.as_tensor(out[KERNELS[1]] - g[KERNELS[1]]),
+        *singular_bases(torch.as_tensor(g[KERNELS[1]]), rank),
+    )
+    np.testing.assert_allclose(moved.numpy(), np.eye(rank).ravel(), atol=0.1)
+
+
+def test_residual_fedavg_adds_the_out_of_subspace_mean():
+    torch = __import__("torch")
+    g = _global()
+    rank = 2
+    U, W = singular_bases(torch.as_tensor(g[KERNELS[0]]), rank)
+    # An update orthogonal to the subspace on both sides: invisible to Diff-GNO.
+    P = np.eye(D) - U.numpy() @ U.numpy().T
+    Q = np.eye(D) - W.numpy() @ W.numpy().T
+    ortho = P @ np.random.default_rng(3).normal(size=(D, D)) @ Q
+    clients = [{k: g[k] + (ortho if k == KERNELS[0] else 0) for k in KERNELS} for _ in range(3)]
+    for residual, expected in (("drop", 0.0), ("fedavg", 1.0)):
+        agg = DiffGNOAggregator(len(KERNELS) * rank * rank, width=32, finetune_steps=1, seed=0)
+        out, _ = aggregate_kernels(
+            {k: g[k] for k in KERNELS},
+            clients,
+            [1.0] * 3,
+            aggregator=agg,
+            rank=rank,
+            residual=residual,
+        )
+        np.testing.assert_allclose(out[KERNELS[0]] - g[KERNELS[0]], expected * ortho, atol=1e-4)
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="kernel_aggregation"):
+        UmedaStrategy(kernel_keys=KERNELS, kernel_aggregation="median")
+    with pytest.raises(ValueError, match="residual"):
+        UmedaStrategy(kernel_keys=KERNELS, residual="keep")
+    with pytest.raises(ValueError, match="kernel_keys"):
+        UmedaStrategy(kernel_keys=[])
+
+
+def test_error_replies_are_skipped_and_the_round_goes_on():
+    # Prepare: one client refused (privacy budget spent); two replied.
+    from flwr.app import Error
+
+    s = _strategy(kernel_aggregation="fedavg")
+    g = _global()
+    ok = [_reply({k: v + 1.0 for k, v in g.items()}, set(g), 10, n) for n in (1, 2)]
+    refused = Message(
+        error=Error(code=9001, reason="privacy budget spent"), metadata=ok[0].metadata
+    )
+    # Execute
+    arrays, _ = s.aggregate_train(1, [ok[0], refused, ok[1]])
+    # Assert
+    np.testing.assert_allclose(arrays["head.b"].numpy(), g["head.b"] + 1.0, rtol=1e-6)

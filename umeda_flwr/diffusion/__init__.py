@@ -1,0 +1,1 @@
+"""Diff-GNO server aggregation: the VE-SDE, its score model and the spectral-latent sampler."""

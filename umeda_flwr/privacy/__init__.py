@@ -1,0 +1,1 @@
+"""Client-side differential privacy: SP-DP clipping and noise, calibration and accounting."""

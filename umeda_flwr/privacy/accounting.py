@@ -1,0 +1,519 @@
+"""Noise calibration and privacy accounting for SP-DP: paper Eq. dp_calib, DESIGN.md 3.7.
+
+The paper calibrates ``sigma_sig = C sqrt(2 ln(1.25/delta)) / epsilon`` (Eq. dp_calib), the
+classic Gaussian-mechanism bound, which is valid only for ``epsilon < 1``. Two calibrations
+replace it, both for the Gaussian mechanism with L2 sensitivity ``C`` that SP-DP is at least as
+private as (see :mod:`umeda_flwr.privacy.spdp`):
+
+- ``"per-round"``: each release is (epsilon, delta)-DP, by the exact analytic Gaussian
+  mechanism (Balle & Wang 2018), for any epsilon > 0.
+- ``"total"``: epsilon is a client's budget for the whole run; the noise multiplier is the
+  smallest whose RDP composition over the planned releases stays within it.
+
+Epsilon spent is reported with Flower's ``flwr.serverapp.RdpAccountant`` (dp-accounting). The
+client adds its noise itself, so the server sees each of its releases: a client's loss
+composes over the rounds it took part in, with no amplification by sampling. Adjacency is
+client-level add-or-remove (the client's data vs. none); between two datasets of the same
+client (replace-one) the sensitivity is ``2 C``, i.e. the noise multiplier halves.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import numbers
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields
+
+from flwr.serverapp import (
+    GaussianPrivacyEvent,
+    NeighboringRelation,
+    PrivacyConfig,
+    RdpAccountant,
+    SamplingMethod,
+)
+from scipy.optimize import brentq
+from scipy.special import log_ndtr
+
+CALIBRATIONS = ("per-round", "total")
+
+_MAX_BRACKET_STEPS = 200
+_TOTAL_RTOL = 1e-6
+_LEDGER_SCHEMA = 1
+
+
+class BudgetExhausted(Exception):
+    """Raised when one more release would take a client past its privacy budget."""
+
+
+def gaussian_delta(*, sigma: float, epsilon: float, sensitivity: float = 1.0) -> float:
+    """Exact delta of the Gaussian mechanism at ``epsilon`` (Balle & Wang 2018, Thm. 8).
+
+    ``delta = Phi(D/(2 sigma) - epsilon sigma/D) - e^epsilon Phi(-D/(2 sigma) - epsilon sigma/D)``
+    with ``D`` the L2 sensitivity, evaluated in log space so that it stays accurate for tiny
+    delta and large epsilon.
+
+    Parameters
+    ----------
+    sigma : float
+        Noise std, ``> 0``.
+    epsilon : float
+        ``>= 0``.
+    sensitivity : float
+        L2 sensitivity ``D > 0``.
+
+    Returns
+    -------
+    float
+        The smallest delta for which the mechanism is (epsilon, delta)-DP.
+
+    """
+    _check_positive("sigma", sigma)
+    _check_positive("sensitivity", sensitivity)
+    if not (math.isfinite(epsilon) and epsilon >= 0):
+        raise ValueError(f"epsilon must be a finite number >= 0, got {epsilon!r}")
+    log_delta = _log_gaussian_delta(sigma / sensitivity, epsilon)
+    return math.exp(log_delta) if log_delta > -math.inf else 0.0
+
+
+def analytic_gaussian_sigma(*, epsilon: float, delta: float, sensitivity: float = 1.0) -> float:
+    """Smallest sigma for which the Gaussian mechanism is (epsilon, delta)-DP, any epsilon > 0.
+
+    Inverts :func:`gaussian_delta` (decreasing in sigma) by a bracketing root find on
+    ``log delta`` over ``log sigma``, then rounds up so the result never overshoots delta.
+
+    Parameters
+    ----------
+    epsilon : float
+        ``> 0``.
+    delta : float
+        In ``(0, 1)``.
+    sensitivity : float
+        L2 sensitivity ``> 0`` (the clipping bound ``C``).
+
+    Returns
+    -------
+    float
+        ``sigma`` with ``gaussian_delta(sigma=sigma, ...) <= delta``, minimal to about 1e-12.
+
+    """
+    _check_positive("epsilon", epsilon)
+    _check_delta(delta)
+    _check_positive("sensitivity", sensitivity)
+    log_target = math.log(delta)
+
+    def excess(log_multiplier: float) -> float:
+        return _log_gaussian_delta(math.exp(log_multiplier), epsilon) - log_target
+
+    low = _bracket(excess, start=0.0, step=-1.0, keep_going=lambda value: value <= 0)
+    high = _bracket(excess, start=0.0, step=1.0, keep_going=lambda value: value > 0)
+    root = brentq(excess, low, high, xtol=1e-15, rtol=4 * 2.0**-52, maxiter=500)
+    sigma = math.exp(root) * sensitivity
+    for _ in range(1000):
+        if gaussian_delta(sigma=sigma, epsilon=epsilon, sensitivity=sensitivity) <= delta:
+            return sigma
+        sigma *= 1.0 + 1e-14
+    raise ArithmeticError(f"no sigma found for epsilon={epsilon}, delta={delta}")
+
+
+def classic_gaussian_sigma(*, epsilon: float, delta: float, sensitivity: float = 1.0) -> float:
+    """The paper's Eq. dp_calib, ``sensitivity * sqrt(2 ln(1.25/delta)) / epsilon``.
+
+    This classic bound (Dwork & Roth 2014, Thm. A.1) is proved only for ``epsilon < 1``; for
+    larger epsilon it is not a valid (epsilon, delta) guarantee. It is kept for comparison
+    and logging only, and raises nothing for ``epsilon >= 1``.
+
+    Parameters
+    ----------
+    epsilon : float
+        ``> 0``.
+    delta : float
+        In ``(0, 1)``.
+    sensitivity : float
+        L2 sensitivity ``> 0``.
+
+    Returns
+    -------
+    float
+        The classic sigma.
+
+    """
+    _check_positive("epsilon", epsilon)
+    _check_delta(delta)
+    _check_positive("sensitivity", sensitivity)
+    return sensitivity * math.sqrt(2.0 * math.log(1.25 / delta)) / epsilon
+
+
+def rdp_epsilon(*, noise_multiplier: float, releases: int, delta: float) -> float:
+    """Epsilon after ``releases`` Gaussian releases, by Flower's ``RdpAccountant``.
+
+    No subsampling: the client noises its own update, so against the server there is no
+    amplification by sampling.
+
+    Parameters
+    ----------
+    noise_multiplier : float
+        ``sigma / sensitivity``, ``> 0``.
+    releases : int
+        Number of releases, ``>= 0``.
+    delta : float
+        In ``(0, 1)``.
+
+    Returns
+    -------
+    float
+        The composed epsilon (0 for no release).
+
+    """
+    _check_positive("noise_multiplier", noise_multiplier)
+    _check_count("releases", releases, minimum=0)
+    _check_delta(delta)
+    if releases == 0:
+        return 0.0
+    accountant = RdpAccountant(_flower_config(delta))
+    accountant.compose(_flower_event(noise_multiplier), count=releases)
+    return accountant.get_epsilon(delta)
+
+
+def total_budget_noise_multiplier(*, epsilon: float, delta: float, releases: int) -> float:
+    """Smallest noise multiplier whose RDP epsilon over ``releases`` is at most ``epsilon``.
+
+    Geometric bisection on :func:`rdp_epsilon` (decreasing in the noise multiplier) to a
+    relative width of 1e-6; the upper end is returned, so the budget is never overshot.
+
+    Parameters
+    ----------
+    epsilon : float
+        The run budget, ``> 0``.
+    delta : float
+        In ``(0, 1)``.
+    releases : int
+        Planned releases, ``>= 1``.
+
+    Returns
+    -------
+    float
+        The noise multiplier.
+
+    """
+    _check_positive("epsilon", epsilon)
+    _check_delta(delta)
+    _check_count("releases", releases, minimum=1)
+
+    def within(log_multiplier: float) -> bool:
+        return (
+            rdp_epsilon(noise_multiplier=math.exp(log_multiplier), releases=releases, delta=delta)
+            <= epsilon
+        )
+
+    high = _bracket(within, start=0.0, step=1.0, keep_going=lambda ok: not ok)
+    low = _bracket(within, start=high, step=-1.0, keep_going=lambda ok: ok)
+    while high - low > _TOTAL_RTOL:
+        middle = 0.5 * (low + high)
+        if within(middle):
+            high = middle
+        else:
+            low = middle
+    return math.exp(high)
+
+
+def planned_releases(*, num_rounds: int, fraction_train: float) -> int:
+    """Expected number of rounds a client takes part in, ``ceil(fraction_train * num_rounds)``.
+
+    Under random sampling a client may be picked more often than this; with a ``"total"``
+    calibration its :class:`ClientAccountant` then refuses the extra rounds.
+
+    Parameters
+    ----------
+    num_rounds : int
+        Server rounds, ``>= 1``.
+    fraction_train : float
+        Fraction of clients sampled per round, in ``(0, 1]``.
+
+    Returns
+    -------
+    int
+        Planned releases, ``>= 1``.
+
+    """
+    _check_count("num_rounds", num_rounds, minimum=1)
+    if not (math.isfinite(fraction_train) and 0 < fraction_train <= 1):
+        raise ValueError(f"fraction_train must be in (0, 1], got {fraction_train!r}")
+    # The tolerance keeps 0.55 * 100 = 55.00000000000001 from becoming 56.
+    return max(1, math.ceil(fraction_train * num_rounds - 1e-9))
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A client's noise calibration, from :func:`calibrate`.
+
+    Attributes
+    ----------
+    calibration : str
+        ``"per-round"`` or ``"total"``.
+    epsilon, delta : float
+        Per release (``"per-round"``) or for the whole run (``"total"``).
+    clip : float
+        Clipping bound ``C``, the L2 sensitivity.
+    releases : int
+        Planned releases of one client.
+    sigma_sig : float
+        Noise std in the signal subspace (and on non-kernel keys).
+    noise_multiplier : float
+        ``sigma_sig / clip``.
+    paper_sigma : float
+        Eq. dp_calib at ``epsilon`` read as a per-release budget, for the log; a valid bound
+        only for ``epsilon < 1``.
+
+    """
+
+    calibration: str
+    epsilon: float
+    delta: float
+    clip: float
+    releases: int
+    sigma_sig: float
+    noise_multiplier: float
+    paper_sigma: float
+
+    def epsilon_total(self) -> float:
+        """Epsilon of one client after all planned releases, by RDP at ``delta``."""
+        return rdp_epsilon(
+            noise_multiplier=self.noise_multiplier, releases=self.releases, delta=self.delta
+        )
+
+    def summary(self) -> str:
+        """One line saying what epsilon means and what noise it buys."""
+        noise = (
+            f"sigma_sig={self.sigma_sig:.4g} for clip C={self.clip:g} "
+            f"(noise multiplier {self.noise_multiplier:.4g})"
+        )
+        if self.calibration == "per-round":
+            return (
+                f"per-round: each release is ({self.epsilon:g}, {self.delta:g})-DP (analytic "
+                f"Gaussian), {noise}; the run's {self.releases} releases compose to "
+                f"epsilon={self.epsilon_total():.4g} by RDP (client-level, against the server)"
+            )
+        return (
+            f"total: epsilon={self.epsilon:g} at delta={self.delta:g} is each client's budget "
+            f"for the whole run of {self.releases} releases (RDP, client-level, against the "
+            f"server, no amplification by sampling), {noise}"
+        )
+
+
+def calibrate(
+    *, epsilon: float, delta: float, clip: float, calibration: str, releases: int
+) -> Calibration:
+    """Calibrate ``sigma_sig`` for a privacy target.
+
+    Parameters
+    ----------
+    epsilon : float
+        ``> 0``; per release for ``"per-round"``, the run budget for ``"total"``.
+    delta : float
+        In ``(0, 1)``.
+    clip : float
+        Clipping bound ``C > 0``.
+    calibration : str
+        ``"per-round"`` (analytic Gaussian per release) or ``"total"`` (RDP over the run).
+    releases : int
+        Planned releases of one client, ``>= 1`` (see :func:`planned_releases`).
+
+    Returns
+    -------
+    Calibration
+        The calibrated noise.
+
+    """
+    _check_positive("epsilon", epsilon)
+    _check_delta(delta)
+    _check_positive("clip", clip)
+    _check_count("releases", releases, minimum=1)
+    if calibration == "per-round":
+        sigma_sig = analytic_gaussian_sigma(epsilon=epsilon, delta=delta, sensitivity=clip)
+        noise_multiplier = sigma_sig / clip
+    elif calibration == "total":
+        noise_multiplier = total_budget_noise_multiplier(
+            epsilon=epsilon, delta=delta, releases=releases
+        )
+        sigma_sig = noise_multiplier * clip
+    else:
+        raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
+    return Calibration(
+        calibration=calibration,
+        epsilon=float(epsilon),
+        delta=float(delta),
+        clip=float(clip),
+        releases=int(releases),
+        sigma_sig=sigma_sig,
+        noise_multiplier=noise_multiplier,
+        paper_sigma=classic_gaussian_sigma(epsilon=epsilon, delta=delta, sensitivity=clip),
+    )
+
+
+class ClientAccountant:
+    """One client's privacy ledger over the rounds it takes part in.
+
+    Every release uses the calibration's noise multiplier; epsilon spent is their RDP
+    composition at ``calibration.delta``. Kept in Flower's ``context.state`` as
+    :meth:`to_json`.
+
+    Parameters
+    ----------
+    calibration : Calibration
+        The run's calibration.
+
+    """
+
+    def __init__(self, calibration: Calibration) -> None:
+        self.calibration = calibration
+        self._releases = 0
+
+    @property
+    def budget(self) -> float | None:
+        """The run budget epsilon (``"total"``), or ``None`` (``"per-round"``: no run budget)."""
+        return self.calibration.epsilon if self.calibration.calibration == "total" else None
+
+    @property
+    def releases(self) -> int:
+        """Releases recorded so far."""
+        return self._releases
+
+    def epsilon_spent(self) -> float:
+        """Epsilon of the releases so far, composed by RDP (0 before any)."""
+        return self._epsilon_after(self._releases)
+
+    def would_exceed(self) -> bool:
+        """Whether one more release would pass the budget (never, without a budget)."""
+        budget = self.budget
+        return budget is not None and self._epsilon_after(self._releases + 1) > budget
+
+    def spend(self) -> float:
+        """Record one release and return the new epsilon spent.
+
+        Raises
+        ------
+        BudgetExhausted
+            If the release would pass the budget; nothing is recorded then.
+
+        """
+        if self.would_exceed():
+            raise BudgetExhausted(
+                f"privacy budget exhausted: this client's budget is epsilon={self.budget:g} "
+                f"at delta={self.calibration.delta:g} for the whole run; {self._releases} "
+                f"releases have spent epsilon={self.epsilon_spent():.4g} and one more would "
+                f"spend {self._epsilon_after(self._releases + 1):.4g}, so it refuses this round"
+            )
+        self._releases += 1
+        return self.epsilon_spent()
+
+    def to_json(self) -> str:
+        """The ledger as a JSON string (calibration included, to detect changes)."""
+        return json.dumps(
+            {
+                "schema": _LEDGER_SCHEMA,
+                "calibration": asdict(self.calibration),
+                "releases": self._releases,
+            },
+            sort_keys=True,
+        )
+
+    @classmethod
+    def from_json(cls, calibration: Calibration, text: str) -> ClientAccountant:
+        """Restore a ledger written by :meth:`to_json` under the same calibration.
+
+        Raises
+        ------
+        ValueError
+            If ``text`` is not such a ledger, or it was written under another calibration.
+
+        """
+        try:
+            state = json.loads(text)
+            schema, stored, releases = state["schema"], state["calibration"], state["releases"]
+        except (TypeError, ValueError, KeyError) as exc:
+            raise ValueError(f"not a privacy ledger: {text[:80]!r}") from exc
+        if schema != _LEDGER_SCHEMA:
+            raise ValueError(f"unsupported privacy ledger schema {schema!r}")
+        current = asdict(calibration)
+        if not isinstance(stored, dict) or stored != current:
+            stored = stored if isinstance(stored, dict) else {}
+            changed = ", ".join(
+                f"{f.name}: {stored.get(f.name)!r} -> {current[f.name]!r}"
+                for f in fields(Calibration)
+                if stored.get(f.name) != current[f.name]
+            )
+            raise ValueError(
+                f"the privacy calibration changed since this ledger was written ({changed}); "
+                "epsilon spent under the old noise cannot be carried over"
+            )
+        if isinstance(releases, bool) or not isinstance(releases, int) or releases < 0:
+            raise ValueError(f"privacy ledger has an invalid release count {releases!r}")
+        accountant = cls(calibration)
+        accountant._releases = releases
+        return accountant
+
+    def _epsilon_after(self, releases: int) -> float:
+        return rdp_epsilon(
+            noise_multiplier=self.calibration.noise_multiplier,
+            releases=releases,
+            delta=self.calibration.delta,
+        )
+
+
+def _log_gaussian_delta(multiplier: float, epsilon: float) -> float:
+    """``log delta`` of the Gaussian mechanism with noise multiplier ``sigma / D``."""
+    log_first = float(log_ndtr(0.5 / multiplier - epsilon * multiplier))
+    log_second = float(log_ndtr(-0.5 / multiplier - epsilon * multiplier))
+    log_ratio = epsilon + log_second - log_first  # log(e^eps Phi(b) / Phi(a)), < 0 in exact math
+    if log_ratio >= 0:
+        return -math.inf
+    return log_first + math.log(-math.expm1(log_ratio))
+
+
+def _bracket(
+    function: Callable[[float], object],
+    *,
+    start: float,
+    step: float,
+    keep_going: Callable[[object], bool],
+) -> float:
+    """Walk ``start, start + step, ...`` while ``keep_going(function(x))``; return the end."""
+    x = start
+    for _ in range(_MAX_BRACKET_STEPS):
+        if not keep_going(function(x)):
+            return x
+        x += step
+    raise ArithmeticError(f"no bracket found within {_MAX_BRACKET_STEPS} steps from {start}")
+
+
+def _flower_config(delta: float) -> PrivacyConfig:
+    return PrivacyConfig(
+        target_delta=delta,
+        population_size=1,
+        neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE,
+        sampling_method=SamplingMethod.NO_AMPLIFICATION,
+    )
+
+
+def _flower_event(noise_multiplier: float) -> GaussianPrivacyEvent:
+    return GaussianPrivacyEvent(noise_multiplier=noise_multiplier, sample_size=1, population_size=1)
+
+
+def _check_positive(name: str, value: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a number > 0, got {value!r}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+def _check_delta(delta: float) -> None:
+    if isinstance(delta, bool) or not isinstance(delta, numbers.Real):
+        raise ValueError(f"delta must be a number in (0, 1), got {delta!r}")
+    if not (math.isfinite(delta) and 0 < delta < 1):
+        raise ValueError(f"delta must be in (0, 1), got {delta!r}")
+
+
+def _check_count(name: str, value: int, *, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
