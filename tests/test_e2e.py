@@ -96,9 +96,9 @@ def _flwr_run(env, out: Path, run_name: str, extra: str, supernodes: int = 3):
     return log
 
 
-def test_flwr_run_fedavg_writes_results(flwr_env, tmp_path):
-    log = _flwr_run(flwr_env, tmp_path, "fedavg", "strategy='fedavg'")
-    run_dir = tmp_path / "fedavg"
+def test_flwr_run_default_umeda_with_spdp_writes_results(flwr_env, tmp_path):
+    log = _flwr_run(flwr_env, tmp_path, "umeda", "privacy.mechanism='spdp' privacy.test-seed=3")
+    run_dir = tmp_path / "umeda"
     for name in ("config.toml", "results.json", "metrics.csv", "curves.png", "model.pt"):
         assert (run_dir / name).is_file(), f"{name} missing; log:\n{log}"
     results = json.loads((run_dir / "results.json").read_text())
@@ -114,14 +114,18 @@ def test_flwr_run_fedavg_writes_results(flwr_env, tmp_path):
             "aggregate_s",
             "fed_mpjpe_mm",
             "train_loss",
+            "epsilon",
         ):
             assert entry[key] is not None, key
         assert entry["bytes_up"] > 0 and entry["bytes_down"] > 0
         assert {c["partition-id"] for c in entry["clients"]} == {0, 1, 2}
+    # Per-round calibration: the worst client's cumulative epsilon grows every round.
+    assert results["rounds"][1]["epsilon"] < results["rounds"][2]["epsilon"]
     final = results["final"]
     assert final["mean_predictor_mpjpe_mm"] > 0 and final["num_partitions"] == 3
-    assert results["config"]["strategy"] == "fedavg"
-    assert "[round 2/2]" in log
+    assert results["config"]["strategy"] == "umeda"
+    assert "Starting UmedaStrategy strategy" in log
+    assert "[round 2/2]" in log and "epsilon" in log
 
 
 def test_flwr_run_with_a_users_strategy_class(flwr_env, tmp_path):

@@ -20,7 +20,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from umeda_flwr.diffusion.diffgno import DiffGNOAggregator, project, reconstruct, singular_bases
+from umeda_flwr.diffusion.diffgno import (
+    DiffGNOAggregator,
+    project,
+    reconstruct,
+    singular_bases,
+    torch_threads,
+)
 
 RESIDUALS = ("drop", "fedavg")
 KERNEL_AGGREGATIONS = ("diffgno", "fedavg")
@@ -79,6 +85,23 @@ def aggregate_kernels(
         raise ValueError(f"residual must be one of {RESIDUALS}, got {residual!r}")
     if not client_kernels:
         raise ValueError("no client kernels to aggregate")
+    # The server shares its cores with whatever else runs (Ray actors in a simulation);
+    # small linear algebra is many times faster on one thread than on oversubscribed ones.
+    with torch_threads(aggregator.num_threads):
+        return _aggregate_kernels(
+            global_kernels, client_kernels, weights, aggregator, rank, eta_s, residual
+        )
+
+
+def _aggregate_kernels(
+    global_kernels: Mapping[str, np.ndarray],
+    client_kernels: Sequence[Mapping[str, np.ndarray]],
+    weights: Sequence[float],
+    aggregator: DiffGNOAggregator,
+    rank: int,
+    eta_s: float,
+    residual: str,
+) -> tuple[dict[str, np.ndarray], KernelReport]:
     keys = list(global_kernels)
     w = torch.as_tensor(np.asarray(weights, dtype=np.float64))
     w = (w / w.sum()).to(torch.float32)
@@ -86,8 +109,8 @@ def aggregate_kernels(
     for key in keys:
         theta = torch.as_tensor(np.asarray(global_kernels[key]), dtype=torch.float32)
         bases[key] = singular_bases(theta, rank)
-        local = torch.stack(
-            [torch.as_tensor(np.asarray(c[key]), dtype=torch.float32) for c in client_kernels]
+        local = torch.from_numpy(
+            np.stack([np.asarray(c[key], dtype=np.float32) for c in client_kernels])
         )
         deltas[key] = local - theta
     # One state per client: its per-layer coefficients side by side, (n, layers * r^2).
@@ -98,8 +121,10 @@ def aggregate_kernels(
         theta_star = consensus[i * rank * rank : (i + 1) * rank * rank]
         update = reconstruct(theta_star, *bases[key])
         if residual == "fedavg":
-            inside = reconstruct(project(deltas[key], *bases[key]), *bases[key])
-            outside = torch.tensordot(w, deltas[key] - inside, dims=1)
+            # The projection is linear, so the mean of the out-of-subspace parts is the
+            # out-of-subspace part of the mean: one d x d product instead of one per client.
+            mean = torch.tensordot(w, deltas[key], dims=1)
+            outside = mean - reconstruct(project(mean, *bases[key]), *bases[key])
             residual_sq += float(outside.pow(2).sum())
             update = update + outside
         theta = torch.as_tensor(np.asarray(global_kernels[key]), dtype=torch.float32)

@@ -443,7 +443,7 @@ class DiffGNOAggregator:
             raise ValueError(f"DiffGNOAggregator.aggregate got non-finite states in rows {rows}.")
         generator = self._generator(_ROUND_STREAM, self.rounds)
         self.rounds += 1
-        with _torch_threads(self.num_threads):
+        with torch_threads(self.num_threads):
             return self._aggregate(states, generator)
 
     def _aggregate(self, states: Tensor, generator: torch.Generator) -> Tensor:
@@ -544,7 +544,8 @@ def _project_to_row_space(v: Tensor, rows: Tensor) -> Tensor:
 
 
 @contextmanager
-def _torch_threads(num_threads: int | None) -> Iterator[None]:
+def torch_threads(num_threads: int | None) -> Iterator[None]:
+    """Run the block with ``num_threads`` torch threads (``None``: leave the setting alone)."""
     if num_threads is None or num_threads == torch.get_num_threads():
         yield
         return
