@@ -32,12 +32,7 @@ from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.partition import ClientData, load_client_data
 from umeda_flwr.data.synthetic import ACTIONS
 from umeda_flwr.nn.model import UmedaModel, build_model, feature_seed, kernel_keys, trained_keys
-from umeda_flwr.privacy.accounting import (
-    Calibration,
-    ClientAccountant,
-    calibrate,
-    planned_releases,
-)
+from umeda_flwr.privacy.accounting import Calibration, ClientAccountant
 from umeda_flwr.privacy.spdp import dp_generator, privatize_update, scope_warning, signal_basis
 from umeda_flwr.training import TensorData, evaluate, to_tensors, train_local
 
@@ -132,19 +127,10 @@ def _ledger(context: Context, cfg: UmedaConfig) -> ClientAccountant:
 
 @lru_cache(maxsize=4)
 def _calibration(cfg: UmedaConfig) -> Calibration:
-    p = cfg.privacy
-    warning = scope_warning(p.scope)
+    warning = scope_warning(cfg.privacy.scope)
     if warning:
         log(WARNING, "%s", warning)
-    return calibrate(
-        epsilon=p.epsilon,
-        delta=p.delta,
-        clip=p.clip,
-        calibration=p.calibration,
-        releases=planned_releases(
-            num_rounds=cfg.num_server_rounds, fraction_train=cfg.fraction_train
-        ),
-    )
+    return cfg.privacy_calibration()
 
 
 def _privatized_state(

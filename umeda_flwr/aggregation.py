@@ -88,51 +88,39 @@ def aggregate_kernels(
     # The server shares its cores with whatever else runs (Ray actors in a simulation);
     # small linear algebra is many times faster on one thread than on oversubscribed ones.
     with torch_threads(aggregator.num_threads):
-        return _aggregate_kernels(
-            global_kernels, client_kernels, weights, aggregator, rank, eta_s, residual
+        keys = list(global_kernels)
+        w = torch.as_tensor(np.asarray(weights, dtype=np.float64))
+        w = (w / w.sum()).to(torch.float32)
+        bases, deltas, thetas = {}, {}, {}
+        for key in keys:
+            theta = thetas[key] = torch.as_tensor(
+                np.asarray(global_kernels[key]), dtype=torch.float32
+            )
+            bases[key] = singular_bases(theta, rank)
+            local = torch.from_numpy(
+                np.stack([np.asarray(c[key], dtype=np.float32) for c in client_kernels])
+            )
+            deltas[key] = local - theta
+        # One state per client: its per-layer coefficients side by side, (n, layers * r^2).
+        states = torch.cat([project(deltas[k], *bases[k]) for k in keys], dim=1)
+        consensus = aggregator.aggregate(states)
+        out, residual_sq = {}, 0.0
+        for i, key in enumerate(keys):
+            theta_star = consensus[i * rank * rank : (i + 1) * rank * rank]
+            update = reconstruct(theta_star, *bases[key])
+            if residual == "fedavg":
+                # The projection is linear, so the mean of the out-of-subspace parts is the
+                # out-of-subspace part of the mean: one d x d product instead of one per client.
+                mean = torch.tensordot(w, deltas[key], dims=1)
+                outside = mean - reconstruct(project(mean, *bases[key]), *bases[key])
+                residual_sq += float(outside.pow(2).sum())
+                update = update + outside
+            dtype = np.asarray(global_kernels[key]).dtype
+            out[key] = (thetas[key] + eta_s * update).numpy().astype(dtype)
+        report = KernelReport(
+            clients=len(client_kernels),
+            state_dim=int(states.shape[1]),
+            consensus_norm=float(consensus.norm()),
+            residual_norm=residual_sq**0.5,
         )
-
-
-def _aggregate_kernels(
-    global_kernels: Mapping[str, np.ndarray],
-    client_kernels: Sequence[Mapping[str, np.ndarray]],
-    weights: Sequence[float],
-    aggregator: DiffGNOAggregator,
-    rank: int,
-    eta_s: float,
-    residual: str,
-) -> tuple[dict[str, np.ndarray], KernelReport]:
-    keys = list(global_kernels)
-    w = torch.as_tensor(np.asarray(weights, dtype=np.float64))
-    w = (w / w.sum()).to(torch.float32)
-    bases, deltas = {}, {}
-    for key in keys:
-        theta = torch.as_tensor(np.asarray(global_kernels[key]), dtype=torch.float32)
-        bases[key] = singular_bases(theta, rank)
-        local = torch.from_numpy(
-            np.stack([np.asarray(c[key], dtype=np.float32) for c in client_kernels])
-        )
-        deltas[key] = local - theta
-    # One state per client: its per-layer coefficients side by side, (n, layers * r^2).
-    states = torch.cat([project(deltas[k], *bases[k]) for k in keys], dim=1)
-    consensus = aggregator.aggregate(states)
-    out, residual_sq = {}, 0.0
-    for i, key in enumerate(keys):
-        theta_star = consensus[i * rank * rank : (i + 1) * rank * rank]
-        update = reconstruct(theta_star, *bases[key])
-        if residual == "fedavg":
-            # The projection is linear, so the mean of the out-of-subspace parts is the
-            # out-of-subspace part of the mean: one d x d product instead of one per client.
-            mean = torch.tensordot(w, deltas[key], dims=1)
-            outside = mean - reconstruct(project(mean, *bases[key]), *bases[key])
-            residual_sq += float(outside.pow(2).sum())
-            update = update + outside
-        theta = torch.as_tensor(np.asarray(global_kernels[key]), dtype=torch.float32)
-        out[key] = (theta + eta_s * update).numpy().astype(np.asarray(global_kernels[key]).dtype)
-    report = KernelReport(
-        clients=len(client_kernels),
-        state_dim=int(states.shape[1]),
-        consensus_norm=float(consensus.norm()),
-        residual_norm=residual_sq**0.5,
-    )
-    return out, report
+        return out, report

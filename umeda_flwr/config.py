@@ -18,7 +18,7 @@ from typing import Any
 from umeda_flwr.aggregation import KERNEL_AGGREGATIONS, RESIDUALS
 from umeda_flwr.diffusion.diffgno import CONSENSUS
 from umeda_flwr.nn.attention import ATTENTION_KINDS, GATE_MODES
-from umeda_flwr.privacy.accounting import CALIBRATIONS
+from umeda_flwr.privacy.accounting import CALIBRATIONS, Calibration, calibrate, planned_releases
 from umeda_flwr.privacy.spdp import MECHANISMS, SCOPES
 
 CLIENT_TYPES = ("A", "B", "C")
@@ -283,6 +283,19 @@ class UmedaConfig:
             self.privacy.rank <= self.model.d_model,
             "privacy.rank",
             f"{self.privacy.rank} exceeds the kernel size model.d-model={self.model.d_model}",
+        )
+
+    def privacy_calibration(self) -> Calibration:
+        """The clients' noise calibration for this run (releases planned from the sampling)."""
+        p = self.privacy
+        return calibrate(
+            epsilon=p.epsilon,
+            delta=p.delta,
+            clip=p.clip,
+            calibration=p.calibration,
+            releases=planned_releases(
+                num_rounds=self.num_server_rounds, fraction_train=self.fraction_train
+            ),
         )
 
     @classmethod

@@ -18,7 +18,6 @@ from umeda_flwr.data.synthetic import ACTIONS
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.metering import MeteredGrid, RoundLog, instrument
 from umeda_flwr.nn.model import ModelOutput, build_model, feature_seed
-from umeda_flwr.privacy.accounting import calibrate, planned_releases
 from umeda_flwr.privacy.spdp import scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
 from umeda_flwr.training import (
@@ -83,15 +82,7 @@ def log_privacy(cfg: UmedaConfig) -> None:
     if p.mechanism == "none":
         log(WARNING, "privacy.mechanism='none': client updates are uploaded without DP")
         return
-    calibration = calibrate(
-        epsilon=p.epsilon,
-        delta=p.delta,
-        clip=p.clip,
-        calibration=p.calibration,
-        releases=planned_releases(
-            num_rounds=cfg.num_server_rounds, fraction_train=cfg.fraction_train
-        ),
-    )
+    calibration = cfg.privacy_calibration()
     log(INFO, "Privacy (%s, scope %s): %s", p.mechanism, p.scope, calibration.summary())
     log(
         INFO,
