@@ -79,7 +79,7 @@ class RunRecorder:
         self.final = dict(final)
         torch.save(dict(state_dict), self.run_dir / "model.pt")
         self._write()
-        plot_curves(self.rounds, self.run_dir / "curves.png")
+        plot_curves(self.rounds, self.run_dir / "curves.png", final=self.final)
 
     def _write(self) -> None:
         results = {"config": self.config, "final": self.final, "rounds": self.rounds}
@@ -93,8 +93,13 @@ class RunRecorder:
         tmp.replace(self.run_dir / "metrics.csv")
 
 
-def plot_curves(rounds: list[dict[str, Any]], path: Path) -> None:
-    """Global MPJPE, top-1, localization RMSE and training loss over rounds."""
+def plot_curves(
+    rounds: list[dict[str, Any]], path: Path, final: Mapping[str, Any] | None = None
+) -> None:
+    """Global MPJPE, top-1, localization RMSE and training loss over rounds.
+
+    With ``final``, the trivial predictor's MPJPE and RMSE are drawn as reference lines.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -118,6 +123,10 @@ def plot_curves(rounds: list[dict[str, Any]], path: Path) -> None:
             if fed:
                 xs, ys = zip(*fed, strict=True)
                 ax.plot(xs, ys, marker="s", linestyle="--", label="clients' held-out")
+            ax.legend(fontsize=7)
+        reference = (final or {}).get(f"mean_predictor_{key}")
+        if _finite(reference):
+            ax.axhline(reference, color="grey", linestyle=":", label="mean predictor")
             ax.legend(fontsize=7)
         ax.set_xlabel("round")
         ax.set_title(label, fontsize=10)
