@@ -132,7 +132,7 @@ class AggregationConfig:
 
     kernel: str = "diffgno"
     eta_s: float = 1.0
-    residual: str = "fedavg"
+    residual: str = "drop"
 
     def __post_init__(self) -> None:
         _check(
@@ -159,7 +159,7 @@ class DiffusionConfig:
     width: int = 512
     finetune_steps: int = 20
     lr: float = 1e-3
-    consensus: str = "mean-of-samples"
+    consensus: str = "denoise-mean"
     num_samples: int = 16
     denoise_t: float = 0.3
 
