@@ -47,8 +47,18 @@ def train(msg: Message, context: Context) -> Message:
     """Train the received global model on the local split for ``local-steps`` steps."""
     cfg = UmedaConfig.from_run_config(context.run_config)
     local, train_set, _ = _local_data(cfg, *_partition(context))
-    model = _received_model(msg, cfg)
     server_round = int(msg.content["config"].get("server-round", 0))
+    accountant = _ledger(context, cfg) if cfg.privacy.mechanism != "none" else None
+    if accountant is not None and accountant.would_exceed():
+        reason = (
+            f"privacy budget spent: epsilon {accountant.epsilon_spent():.3f} of "
+            f"{accountant.budget:g} after {accountant.releases} releases; refusing round "
+            f"{server_round}"
+        )
+        log(WARNING, "Client %d: %s", local.profile.partition_id, reason)
+        return Message(Error(code=BUDGET_EXHAUSTED, reason=reason), reply_to=msg)
+    received = msg.content["arrays"].to_torch_state_dict()
+    model = _model(cfg, received, server_round)
     seed = np.random.SeedSequence([cfg.seed, local.profile.partition_id, server_round])
     result = train_local(
         model,
@@ -62,17 +72,7 @@ def train(msg: Message, context: Context) -> Message:
     state = model.state_dict()
     keys = trained_keys(state.keys(), local.profile.sensors.modalities)
     metrics = {"train-loss": result.loss, "num-examples": result.num_examples}
-    if cfg.privacy.mechanism != "none":
-        accountant = _ledger(context, cfg)
-        if accountant.would_exceed():
-            reason = (
-                f"privacy budget spent: epsilon {accountant.epsilon_spent():.3f} of "
-                f"{accountant.budget:g} after {accountant.releases} releases; refusing round "
-                f"{server_round}"
-            )
-            log(WARNING, "Client %d: %s", local.profile.partition_id, reason)
-            return Message(Error(code=BUDGET_EXHAUSTED, reason=reason), reply_to=msg)
-        received = msg.content["arrays"].to_torch_state_dict()
+    if accountant is not None:
         stream = (local.profile.partition_id, server_round)
         state = _privatized_state(cfg, accountant.calibration, received, state, keys, stream)
         metrics["epsilon"] = accountant.spend()
@@ -98,7 +98,8 @@ def evaluate_local(msg: Message, context: Context) -> Message:
     """Evaluate the received global model on the local held-out split."""
     cfg = UmedaConfig.from_run_config(context.run_config)
     local, _, test_set = _local_data(cfg, *_partition(context))
-    model = _received_model(msg, cfg)
+    server_round = int(msg.content["config"].get("server-round", 0))
+    model = _model(cfg, msg.content["arrays"].to_torch_state_dict(), server_round)
     scores = evaluate(model, test_set)
     metrics = MetricRecord({**scores, "num-examples": len(test_set)})
     info = ConfigRecord(
@@ -178,9 +179,8 @@ def _local_data(
     return local, to_tensors(local.train), to_tensors(local.test)
 
 
-def _received_model(msg: Message, cfg: UmedaConfig) -> UmedaModel:
+def _model(cfg: UmedaConfig, state: dict[str, torch.Tensor], server_round: int) -> UmedaModel:
     model = build_model(cfg.model, num_actions=len(ACTIONS), seed=cfg.seed)
-    model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
-    server_round = int(msg.content["config"].get("server-round", 0))
+    model.load_state_dict(state)
     model.redraw_features(feature_seed(cfg.seed, cfg.model.feature_redraw, server_round))
     return model
