@@ -61,7 +61,9 @@ def main(grid: Grid, context: Context) -> None:
         "num_partitions": num_partitions,
         "wall_s": recorder.elapsed(),
     }
-    recorder.finish(final, result.arrays.to_torch_state_dict())
+    # A run in which no round aggregated anything still ends with a loadable model.
+    arrays = result.arrays if len(result.arrays) else ArrayRecord(model.state_dict())
+    recorder.finish(final, arrays.to_torch_state_dict())
     log(
         INFO,
         "UMEDA done in %.1f s: MPJPE %.1f mm (mean predictor %.1f), loc RMSE %.1f cm "
