@@ -81,3 +81,34 @@ def test_global_test_set_has_unseen_subjects_and_every_profile():
     assert sum(len(d) for _, d in groups) == CFG.global_test_samples
     assert all((d.subject >= GLOBAL_TEST_SUBJECT_BASE).all() for _, d in groups)
     assert {n.split("/")[1] for n in names} == set(PROFILES)
+
+
+def test_sensing_data_rejects_inconsistent_masks():
+    from umeda_flwr.data.types import SensingData
+
+    n = 2
+    labels = dict(
+        pose=np.zeros((n, 17, 3), np.float32),
+        action=np.zeros(n, np.int64),
+        location=np.zeros((n, 2), np.float32),
+        scene=np.zeros(n, np.int64),
+        subject=np.zeros(n, np.int64),
+    )
+    points = np.zeros((n, 8, 3), np.float32)
+    present = {"lidar": np.ones(n, bool)}
+    with pytest.raises(ValueError, match="mask 'lidar'"):
+        SensingData(
+            inputs={"lidar": points},
+            masks={"lidar": np.ones((n, 7), bool)},
+            present=present,
+            **labels,
+        )
+    with pytest.raises(ValueError, match="no point modality"):
+        SensingData(
+            inputs={"lidar": points},
+            masks={"lidar": np.ones((n, 8), bool), "wifi-csi": np.ones((n, 8), bool)},
+            present=present,
+            **labels,
+        )
+    with pytest.raises(ValueError, match="has no mask"):
+        SensingData(inputs={"lidar": points}, masks={}, present=present, **labels)

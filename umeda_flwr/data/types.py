@@ -74,6 +74,13 @@ class SensingData:
                 raise ValueError(f"point modality {name!r} has no mask")
             if name not in self.present:
                 raise ValueError(f"modality {name!r} has no presence flags")
+        for name, mask in self.masks.items():
+            if name not in POINT_MODALITIES or name not in self.inputs:
+                raise ValueError(f"mask {name!r} belongs to no point modality of this data")
+            if mask.shape != self.inputs[name].shape[:2]:
+                raise ValueError(
+                    f"mask {name!r} is {mask.shape}, its points are {self.inputs[name].shape}"
+                )
         if self.pose.shape[1:] != (NUM_JOINTS, 3):
             raise ValueError(f"pose must be (N, {NUM_JOINTS}, 3), got {self.pose.shape}")
 
