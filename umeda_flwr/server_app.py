@@ -107,7 +107,10 @@ class GlobalEvaluator:
         self.recorder = recorder
         self.round_log = round_log
         self.groups = load_global_test(cfg.data, seed=cfg.seed)
-        self.test = SensingData.concat([data for _, data in self.groups])
+        # Labels only: the inputs stay per group (they differ in sensors); the joined labels
+        # are scored every round, so they are converted to tensors once.
+        self.test = SensingData.concat([_labels_only(data) for _, data in self.groups])
+        self.test_labels = to_tensors(self.test)
         self.tensors = [to_tensors(data) for _, data in self.groups]
         self.model = build_model(cfg.model, num_actions=len(ACTIONS), seed=cfg.seed)
 
@@ -132,7 +135,7 @@ class GlobalEvaluator:
             location=torch.cat([o.location for o in outs]),
             action_logits=torch.cat([o.action_logits for o in outs]),
         )
-        return task_metrics(joined, to_tensors(_labels_only(self.test)))
+        return task_metrics(joined, self.test_labels)
 
     def mean_predictor(self, num_partitions: int) -> dict[str, float]:
         """The trivial predictor's errors: mean pose and location of all clients' training data."""
