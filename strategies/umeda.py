@@ -8,7 +8,6 @@ Flower's own.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterable, Sequence
 from logging import INFO
 from typing import Any
@@ -87,7 +86,6 @@ class UmedaStrategy(FedAvg):
         self.residual = residual
         self.aggregator = aggregator or DiffGNOAggregator(len(self.kernel_keys) * rank * rank)
         self._global: dict[str, np.ndarray] | None = None
-        self.last_kernel_report: dict[str, float] = {}
 
     def summary(self) -> None:
         """Log the strategy's settings, Flower style."""
@@ -136,8 +134,7 @@ class UmedaStrategy(FedAvg):
         keys = other if self.kernel_aggregation == "diffgno" else list(self._global)
         new = modality_aware_average(self._global, states, trained, weights, keys=keys)
         if self.kernel_aggregation == "diffgno":
-            start = time.perf_counter()
-            kernels, report = aggregate_kernels(
+            kernels, _ = aggregate_kernels(
                 {k: self._global[k] for k in self.kernel_keys},
                 [{k: s[k] for k in self.kernel_keys} for s in states],
                 weights,
@@ -147,12 +144,6 @@ class UmedaStrategy(FedAvg):
                 residual=self.residual,
             )
             new.update(kernels)
-            self.last_kernel_report = {
-                "diffgno_s": time.perf_counter() - start,
-                "state_dim": report.state_dim,
-                "consensus_norm": report.consensus_norm,
-                "residual_norm": report.residual_norm,
-            }
         arrays = ArrayRecord({k: Array(np.ascontiguousarray(new[k])) for k in self._global})
         metrics = self.train_metrics_aggr_fn(contents, self.weighted_by_key)
         return arrays, metrics

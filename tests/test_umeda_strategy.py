@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 from flwr.app import (
     Array,
     ArrayRecord,
@@ -106,13 +107,13 @@ def test_diffgno_consensus_lands_near_the_centre_of_the_clients():
     rank = 2
     centre = {}
     for k in KERNELS:
-        U, W = (t.numpy() for t in singular_bases(__import__("torch").as_tensor(g[k]), rank))
+        U, W = (t.numpy() for t in singular_bases(torch.as_tensor(g[k]), rank))
         centre[k] = U @ rng.normal(size=(rank, rank)) @ W.T
     clients = []
     for _ in range(12):
         state = {k: v.copy() for k, v in g.items()}
         for k in KERNELS:
-            U, W = (t.numpy() for t in singular_bases(__import__("torch").as_tensor(g[k]), rank))
+            U, W = (t.numpy() for t in singular_bases(torch.as_tensor(g[k]), rank))
             state[k] = g[k] + centre[k] + 0.05 * U @ rng.normal(size=(rank, rank)) @ W.T
         clients.append(state)
     agg = DiffGNOAggregator(len(KERNELS) * rank * rank, width=64, finetune_steps=20, seed=0)
@@ -135,7 +136,6 @@ def test_diffgno_consensus_lands_near_the_centre_of_the_clients():
 
 def test_layers_never_mix():
     # Prepare: only layer 1's kernel moves; layer 0's consensus must stay put.
-    torch = __import__("torch")
     g = _global()
     rank = 2
     clients = []
@@ -164,7 +164,6 @@ def test_layers_never_mix():
 
 
 def test_residual_fedavg_adds_the_out_of_subspace_mean():
-    torch = __import__("torch")
     g = _global()
     rank = 2
     U, W = singular_bases(torch.as_tensor(g[KERNELS[0]]), rank)
