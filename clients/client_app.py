@@ -29,8 +29,8 @@ from flwr.clientapp import ClientApp
 from flwr.common import log
 
 from umeda_flwr.config import UmedaConfig
-from umeda_flwr.data.partition import ClientData, load_client_data
-from umeda_flwr.data.synthetic import ACTIONS
+from umeda_flwr.data.federation import load_client, num_actions
+from umeda_flwr.data.partition import ClientData
 from umeda_flwr.nn.model import UmedaModel, build_model, feature_seed, kernel_keys, trained_keys
 from umeda_flwr.privacy.accounting import Calibration, ClientAccountant
 from umeda_flwr.privacy.spdp import dp_generator, privatize_update, scope_warning, signal_basis
@@ -175,12 +175,12 @@ def _local_data(
 ) -> tuple[ClientData, TensorData, TensorData]:
     # A client's data is a pure function of (seed, partition, config), so a node keeps it
     # across rounds instead of simulating it anew every round.
-    local = load_client_data(partition_id, num_partitions, cfg.data, seed=cfg.seed)
+    local = load_client(cfg, partition_id, num_partitions)
     return local, to_tensors(local.train), to_tensors(local.test)
 
 
 def _model(cfg: UmedaConfig, state: dict[str, torch.Tensor], server_round: int) -> UmedaModel:
-    model = build_model(cfg.model, num_actions=len(ACTIONS), seed=cfg.seed)
+    model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
     model.load_state_dict(state)
     model.redraw_features(feature_seed(cfg.seed, cfg.model.feature_redraw, server_round))
     return model

@@ -15,7 +15,7 @@ from flwr.serverapp.strategy import FedAvg, Strategy
 
 from strategies.umeda import UmedaStrategy
 from umeda_flwr.config import ConfigError, UmedaConfig
-from umeda_flwr.data.synthetic import ACTIONS
+from umeda_flwr.data.federation import num_actions
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
 from umeda_flwr.diffusion.sde import VESDE
 from umeda_flwr.nn.model import build_model, kernel_keys
@@ -43,7 +43,7 @@ def _fedavg(cfg: UmedaConfig) -> Strategy:
 
 @register("umeda")
 def _umeda(cfg: UmedaConfig) -> Strategy:
-    keys = kernel_keys(build_model(cfg.model, num_actions=len(ACTIONS)).state_dict())
+    keys = kernel_keys(build_model(cfg.model, num_actions=num_actions(cfg)).state_dict())
     diff = cfg.diffusion
     aggregator = DiffGNOAggregator(
         len(keys) * diff.rank**2,

@@ -24,7 +24,10 @@ from umeda_flwr.privacy.spdp import MECHANISMS, SCOPES
 CLIENT_TYPES = ("A", "B", "C")
 
 FEATURE_REDRAW = ("fixed", "per-round")
-DATASETS = ("synthetic",)
+DATASETS = ("synthetic", "mmfi")
+MMFI_PROTOCOLS = ("protocol1", "protocol2", "protocol3")
+MMFI_SPLITS = ("random", "cross-subject", "cross-scene", "manual")
+MMFI_CLIENTS = ("subject", "scene-sensor")
 
 
 class ConfigError(ValueError):
@@ -65,6 +68,73 @@ class DataConfig:
     def types(self) -> tuple[str, ...]:
         """Client types cycled over partition ids, e.g. ``("A", "B", "C")``."""
         return tuple(t.strip() for t in self.client_types.split(",") if t.strip())
+
+
+@dataclass(frozen=True)
+class MMFiConfig:
+    """How a downloaded (or exported) MM-Fi tree is read and federated (prefix ``mmfi.``).
+
+    ``protocol`` selects the actions (MM-Fi's protocol1 daily, protocol2 rehabilitation,
+    protocol3 all); ``split`` how sequences are divided into train and test; ``clients``
+    the natural federation (one client per subject, or per scene x sensor set);
+    ``split-file`` the TOML file of a ``manual`` split.
+    """
+
+    protocol: str = "protocol1"
+    split: str = "random"
+    modalities: str = "wifi-csi,lidar,mmwave"
+    clients: str = "subject"
+    split_file: str = ""
+
+    def __post_init__(self) -> None:
+        _check(
+            self.protocol in MMFI_PROTOCOLS,
+            "mmfi.protocol",
+            f"must be one of {MMFI_PROTOCOLS}, got {self.protocol!r}",
+        )
+        _check(
+            self.split in MMFI_SPLITS,
+            "mmfi.split",
+            f"must be one of {MMFI_SPLITS}, got {self.split!r}",
+        )
+        _check(
+            self.clients in MMFI_CLIENTS,
+            "mmfi.clients",
+            f"must be one of {MMFI_CLIENTS}, got {self.clients!r}",
+        )
+        _check(
+            bool(self.modality_list),
+            "mmfi.modalities",
+            f"must name at least one modality, got {self.modalities!r}",
+        )
+        _check(
+            self.split != "manual" or bool(self.split_file.strip()),
+            "mmfi.split-file",
+            "must name a TOML file when mmfi.split = 'manual'",
+        )
+
+    @property
+    def modality_list(self) -> tuple[str, ...]:
+        """The modalities to read, e.g. ``("wifi-csi", "lidar", "mmwave")``."""
+        return tuple(m.strip() for m in self.modalities.split(",") if m.strip())
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """Settings of the baseline strategies (run-config prefix ``baseline.``).
+
+    ``proximal-mu`` is FedProx's mu; ``server-lr`` and ``server-tau`` are FedAdam's
+    server learning rate eta and adaptivity tau.
+    """
+
+    proximal_mu: float = 0.01
+    server_lr: float = 0.01
+    server_tau: float = 0.001
+
+    def __post_init__(self) -> None:
+        _check(self.proximal_mu >= 0.0, "baseline.proximal-mu", "must be >= 0")
+        _check(self.server_lr > 0.0, "baseline.server-lr", "must be > 0")
+        _check(self.server_tau > 0.0, "baseline.server-tau", "must be > 0")
 
 
 @dataclass(frozen=True)
@@ -246,7 +316,11 @@ class UmedaConfig:
     output_dir: str = "outputs"
     run_name: str = ""
     dataset: str = "synthetic"
+    mmfi_root: str = ""
+    resume: str = ""
     data: DataConfig = field(default_factory=DataConfig)
+    mmfi: MMFiConfig = field(default_factory=MMFiConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     aggregation: AggregationConfig = field(default_factory=AggregationConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
@@ -375,6 +449,8 @@ def _flatten(obj: Any, prefix: str) -> dict[str, Any]:
 
 __all__ = [
     "AggregationConfig",
+    "BaselineConfig",
+    "MMFiConfig",
     "DiffusionConfig",
     "PrivacyConfig",
     "ConfigError",

@@ -13,8 +13,7 @@ from flwr.serverapp import Grid, ServerApp
 
 from strategies import build_strategy
 from umeda_flwr.config import UmedaConfig
-from umeda_flwr.data.partition import load_client_data, load_global_test
-from umeda_flwr.data.synthetic import ACTIONS
+from umeda_flwr.data.federation import load_client, load_global, num_actions
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.metering import MeteredGrid, RoundLog, instrument
 from umeda_flwr.nn.model import ModelOutput, build_model, feature_seed
@@ -41,7 +40,7 @@ def main(grid: Grid, context: Context) -> None:
     log(INFO, "UMEDA run folder: %s", recorder.run_dir)
     log_privacy(cfg)
 
-    model = build_model(cfg.model, num_actions=len(ACTIONS), seed=cfg.seed)
+    model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
     round_log = RoundLog()
     evaluator = GlobalEvaluator(cfg, recorder, round_log)
     result = instrument(strategy, round_log).start(
@@ -106,13 +105,13 @@ class GlobalEvaluator:
         self.cfg = cfg
         self.recorder = recorder
         self.round_log = round_log
-        self.groups = load_global_test(cfg.data, seed=cfg.seed)
+        self.groups = load_global(cfg)
         # Labels only: the inputs stay per group (they differ in sensors); the joined labels
         # are scored every round, so they are converted to tensors once.
         self.test = SensingData.concat([_labels_only(data) for _, data in self.groups])
         self.test_labels = to_tensors(self.test)
         self.tensors = [to_tensors(data) for _, data in self.groups]
-        self.model = build_model(cfg.model, num_actions=len(ACTIONS), seed=cfg.seed)
+        self.model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
 
     def __call__(self, server_round: int, arrays: ArrayRecord) -> MetricRecord:
         """Evaluate ``arrays``, log the round's line and append it to the results."""
@@ -141,9 +140,7 @@ class GlobalEvaluator:
         """The trivial predictor's errors: mean pose and location of all clients' training data."""
         train = SensingData.concat(
             [
-                _labels_only(
-                    load_client_data(pid, num_partitions, self.cfg.data, seed=self.cfg.seed).train
-                )
+                _labels_only(load_client(self.cfg, pid, num_partitions).train)
                 for pid in range(num_partitions)
             ]
         )

@@ -1,0 +1,39 @@
+"""Which data a run federates: the embedded simulator or an MM-Fi tree.
+
+The Flower layer asks this module, never a dataset module directly, so the ClientApp and
+the ServerApp run unchanged on ``dataset = "synthetic"`` and ``dataset = "mmfi"``.
+"""
+
+from __future__ import annotations
+
+from umeda_flwr.config import UmedaConfig
+from umeda_flwr.data.partition import ClientData, load_client_data, load_global_test
+from umeda_flwr.data.synthetic import ACTIONS
+from umeda_flwr.data.types import SensingData
+
+
+def num_actions(cfg: UmedaConfig) -> int:
+    """Number of action classes the model's action head predicts."""
+    if cfg.dataset == "mmfi":
+        from umeda_flwr.data import mmfi
+
+        return mmfi.num_actions(cfg.mmfi)
+    return len(ACTIONS)
+
+
+def load_client(cfg: UmedaConfig, partition_id: int, num_partitions: int) -> ClientData:
+    """Client ``partition_id`` of ``num_partitions``: its train and held-out splits."""
+    if cfg.dataset == "mmfi":
+        from umeda_flwr.data import mmfi
+
+        return mmfi.load_client_data(partition_id, num_partitions, cfg)
+    return load_client_data(partition_id, num_partitions, cfg.data, seed=cfg.seed)
+
+
+def load_global(cfg: UmedaConfig) -> list[tuple[str, SensingData]]:
+    """The server's global held-out set, as (group name, data) pairs of equal sensors."""
+    if cfg.dataset == "mmfi":
+        from umeda_flwr.data import mmfi
+
+        return mmfi.load_global_test(cfg)
+    return load_global_test(cfg.data, seed=cfg.seed)
