@@ -6,45 +6,20 @@ every process it spawned is stopped at the end, also when a test fails.
 """
 
 import json
-import os
-import signal
-import socket
 import subprocess
-import sys
-import time
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-FLWR = Path(sys.executable).with_name("flwr")
-pytestmark = pytest.mark.e2e
-
-SMALL_RUN = (
-    "num-server-rounds=2 local-steps=3 batch-size=16 data.samples-per-client=40 "
-    "data.global-test-samples=32 model.d-model=32 model.features=16"
+from tests.support import (
+    FLWR,
+    ROOT,
+    SMALL_RUN,
+    flwr_environment,
+    flwr_run,
+    stop_processes_mentioning,
 )
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _pids_mentioning(needle: str) -> list[int]:
-    pids = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit() or int(proc.name) == os.getpid():
-            continue
-        try:
-            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            environ = (proc / "environ").read_bytes().decode(errors="replace")
-        except OSError:
-            continue
-        if needle in cmdline or needle in environ:
-            pids.append(int(proc.name))
-    return pids
+pytestmark = pytest.mark.e2e
 
 
 @pytest.fixture(scope="module")
@@ -56,44 +31,17 @@ def flwr_env(tmp_path_factory):
         "class PlainFedAvg(FedAvg):\n"
         "    '''A user's strategy: Flower's FedAvg, unchanged.'''\n"
     )
-    env = {
-        **os.environ,
-        "FLWR_HOME": str(home),
-        "FLWR_LOCAL_SUPERLINK_HTTP_API_PORT": str(_free_port()),
-        "FLWR_LOCAL_CONTROL_API_PORT": str(_free_port()),
-        "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1",
-        "PYTHONPATH": os.pathsep.join([str(user_pkg), os.environ.get("PYTHONPATH", "")]),
-        "PATH": os.pathsep.join([str(FLWR.parent), os.environ["PATH"]]),
-    }
-    yield env
+    yield flwr_environment(home, pythonpath=[user_pkg])
     # Stop the SuperLink `flwr run` left running and everything it started.
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        pids = _pids_mentioning(str(home))
-        for pid in pids:
-            try:
-                os.kill(pid, sig)
-            except ProcessLookupError:
-                pass
-        deadline = time.monotonic() + 10
-        while pids and time.monotonic() < deadline and _pids_mentioning(str(home)):
-            time.sleep(0.2)
+    stop_processes_mentioning(str(home))
 
 
-def _flwr_run(env, out: Path, run_name: str, extra: str, supernodes: int = 3):
-    cmd = [
-        str(FLWR),
-        "run",
-        str(ROOT),
-        "--stream",
-        "--run-config",
+def _flwr_run(env, out, run_name, extra, supernodes=3):
+    return flwr_run(
+        env,
         f"{SMALL_RUN} output-dir='{out}' run-name='{run_name}' {extra}",
-        "--federation-config",
-        f"num-supernodes={supernodes}",
-    ]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=420)
-    log = proc.stdout + proc.stderr
-    assert proc.returncode == 0, log
-    return log
+        supernodes=supernodes,
+    )
 
 
 def test_flwr_run_default_umeda_with_spdp_writes_results(flwr_env, tmp_path):
