@@ -1,0 +1,1 @@
+"""Sub-commands of the ``umeda`` command line, one module per group."""
