@@ -14,8 +14,10 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -50,10 +52,62 @@ def modality_aware_average(
             out[key] = np.array(global_state[key], copy=True)
             continue
         w = np.asarray([weights[i] for i in idx], dtype=np.float64)
-        stacked = np.stack([np.asarray(client_states[i][key], dtype=np.float64) for i in idx])
-        mean = np.tensordot(w / w.sum(), stacked, axes=1)
+        w = w / w.sum()
+        # Accumulate client by client in float64 into one key-sized buffer instead of stacking
+        # all clients in float64 first: the buffers stay in cache. The stack (n x the key, in
+        # float64) and its tensordot were over half of a 40-client UMEDA round of the
+        # paper-size model (measured, `umeda bench round`: 0.25 s of 0.60 s, now ~0.1 s).
+        mean = np.multiply(client_states[idx[0]][key], w[0], dtype=np.float64)
+        term = np.empty_like(mean)
+        for i, wi in zip(idx[1:], w[1:], strict=True):
+            np.multiply(client_states[i][key], wi, out=term, dtype=np.float64)
+            mean += term
         out[key] = mean.astype(np.asarray(global_state[key]).dtype)
     return out
+
+
+def npy_view(data: bytes, dtype: str, shape: Sequence[int]) -> np.ndarray | None:
+    """Read-only array over the bytes of a C-order ``.npy`` file, or None if it is not one.
+
+    Flower's ``Array`` keeps each array as ``.npy`` bytes, and ``Array.numpy()`` parses the
+    header with ``ast.literal_eval`` and copies the data: for a 40-client round of the
+    62-array paper-size model that was ~0.1 s of the server's work (measured, ``umeda bench
+    round``; it is most of a FedAvg round). This returns a zero-copy
+    view instead when the header is version 1-3, C order, and its data has exactly the
+    ``dtype`` and ``shape`` the record declares; otherwise None (the caller falls back to
+    ``numpy()``).
+    """
+    raw = memoryview(data)
+    if len(raw) < 10 or raw[:6] != b"\x93NUMPY" or raw[6] not in (1, 2, 3):
+        return None
+    if raw[6] == 1:
+        start, header_len = 10, int.from_bytes(raw[8:10], "little")
+    else:
+        start, header_len = 12, int.from_bytes(raw[8:12], "little")
+    header = bytes(raw[start : start + header_len])
+    try:
+        kind = np.dtype(dtype)
+    except TypeError:
+        return None
+    shape = tuple(int(n) for n in shape)
+    declared = f"'descr': '{kind.str}', 'fortran_order': False, 'shape': {shape}, ".encode()
+    if kind.hasobject or not header.startswith(b"{" + declared):
+        return None
+    count = math.prod(shape)
+    offset = start + header_len
+    if len(raw) - offset != count * kind.itemsize:
+        return None
+    return np.frombuffer(raw, dtype=kind, count=count, offset=offset).reshape(shape)
+
+
+def array_values(array: Any) -> np.ndarray:
+    """The values of a Flower ``Array``: a read-only zero-copy view where possible.
+
+    Falls back to ``array.numpy()`` (a header parse and a copy) when :func:`npy_view` cannot
+    read the bytes.
+    """
+    view = npy_view(array.data, array.dtype, array.shape)
+    return array.numpy() if view is None else view
 
 
 @dataclass
@@ -93,9 +147,7 @@ def aggregate_kernels(
         w = (w / w.sum()).to(torch.float32)
         bases, deltas, thetas = {}, {}, {}
         for key in keys:
-            theta = thetas[key] = torch.as_tensor(
-                np.asarray(global_kernels[key]), dtype=torch.float32
-            )
+            theta = thetas[key] = torch.tensor(np.asarray(global_kernels[key]), dtype=torch.float32)
             bases[key] = singular_bases(theta, rank)
             local = torch.from_numpy(
                 np.stack([np.asarray(c[key], dtype=np.float32) for c in client_kernels])
