@@ -1,0 +1,186 @@
+"""Flower's deployment runtime on loopback: real SuperLink and SuperNode processes (marked).
+
+One TLS SuperLink with SuperNode authentication and three registered SuperNodes serve
+the whole module, started by ``umeda_flwr.deploy.local`` exactly as ``umeda deploy local
+--tls --auth`` does, with a private FLWR_HOME and free ports. Every process is stopped by
+its recorded pid at the end, also when a test fails; a sweep for anything that still
+mentions the module's folder follows.
+
+The tests run in file order: the last one kills a SuperNode.
+"""
+
+import json
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import tomli_w
+from flwr.common.config import parse_config_args
+
+from tests.support import FLWR, ROOT, SMALL_RUN, stop_processes_mentioning
+from umeda_flwr.deploy import flower_config
+from umeda_flwr.deploy.certs import make_node_keys
+from umeda_flwr.deploy.local import Deployment, start_local, stop_local
+from umeda_flwr.deploy.processes import kill_tree, stop
+
+pytestmark = pytest.mark.deployment
+
+CONNECTION = "umeda-test"
+
+
+@pytest.fixture(scope="module")
+def deployment(tmp_path_factory):
+    root = tmp_path_factory.mktemp("deploy")
+    workdir = root / "work"
+    try:
+        yield start_local(
+            workdir,
+            supernodes=3,
+            tls=True,
+            auth=True,
+            connection=CONNECTION,
+            flwr_home=root / "flwr-home",
+            cwd=root,
+        )
+    finally:
+        if (workdir / "deployment.json").exists():
+            stop_local(workdir)
+        stop_processes_mentioning(str(root))
+
+
+def _run_command(out: Path, run_name: str, extra: str = "") -> list[str]:
+    """`flwr run . <connection>`, the run config given as a TOML file (as conf/*.toml are)."""
+    overrides = parse_config_args([f"{SMALL_RUN} output-dir='{out}' run-name='{run_name}' {extra}"])
+    config_file = out / f"{run_name}.toml"
+    config_file.write_text(tomli_w.dumps(overrides))
+    return [str(FLWR), "run", str(ROOT), CONNECTION, "--stream", "--run-config", str(config_file)]
+
+
+def _log(record) -> str:
+    return Path(record.log).read_text(errors="replace")
+
+
+def _results(out: Path, run_name: str, log: str) -> dict:
+    path = out / run_name / "results.json"
+    assert path.is_file(), f"no results.json; log:\n{log}"
+    return json.loads(path.read_text())
+
+
+def test_connection_is_written_with_the_ca(deployment):
+    config = flower_config.read(deployment.flwr_home)["superlink"][CONNECTION]
+    assert config == {
+        "address": deployment.address,
+        "root-certificates": str(deployment.workdir / "certs" / "ca.crt"),
+    }
+    # The SuperLink serves HTTPS only and was told to refuse unknown SuperNodes.
+    superlink = deployment.process("superlink")
+    assert "--enable-supernode-auth" in superlink.cmdline
+    assert "Uvicorn running on https://" in _log(superlink)
+    assert len(deployment.node_ids) == 3
+
+
+def test_unregistered_supernode_is_refused(deployment, tmp_path):
+    (stray_key,) = make_node_keys(tmp_path, 1, start=9)  # never registered
+    strays = [
+        deployment.add_supernode(
+            "stray-key",
+            node_config="partition-id=0 num-partitions=3",
+            private_key=stray_key.private_key,
+        ),
+        # Without a key a SuperNode makes its own and asks to self-register: also refused.
+        deployment.add_supernode("stray-nokey", node_config="partition-id=1 num-partitions=3"),
+    ]
+    try:
+        for _, proc in strays:
+            proc.wait(timeout=120)
+    finally:
+        stop([record for record, _ in strays])
+    for record, proc in strays:
+        log = _log(record)
+        # flwr logs its exit code 305 (connection refused); the process itself exits with 1.
+        assert proc.returncode != 0, log
+        assert "Exit Code: 305" in log and "Failed to initialize the connection" in log
+        assert "SuperNode ID:" not in log and "Receiving:" not in log
+    superlink_log = _log(deployment.process("superlink"))
+    assert "No SuperNode found with the given public key" in superlink_log
+    # The registered three are all still online, and nobody else is.
+    listing = subprocess.run(
+        [str(FLWR), "supernode", "list", CONNECTION, "--format", "json"],
+        env=deployment.client_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    online = {
+        int(n["node-id"]) for n in json.loads(listing.stdout)["nodes"] if n["status"] == "online"
+    }
+    assert online == set(deployment.node_ids.values())
+
+
+def test_flwr_run_of_two_rounds_on_tls_and_authenticated_supernodes(deployment, tmp_path):
+    proc = subprocess.run(
+        _run_command(tmp_path, "tls-auth"),
+        env=deployment.client_env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, log
+    results = _results(tmp_path, "tls-auth", log)
+    assert [r["round"] for r in results["rounds"]] == [0, 1, 2]
+    for entry in results["rounds"][1:]:
+        trained = {c["partition-id"] for c in entry["clients"] if c["phase"] == "train"}
+        assert trained == {0, 1, 2}
+        assert entry["bytes_up"] > 0 and not entry["failures"]
+    for name in ("config.toml", "metrics.csv", "model.pt"):
+        assert (tmp_path / "tls-auth" / name).is_file(), name
+    assert log.count("aggregate_train: Received 3 results and 0 failures") == 2
+    for i in range(3):
+        assert _log(deployment.process(f"supernode-{i}")).count("Receiving: train message") >= 2
+    # The refused SuperNodes of the previous test never got anything.
+    for name in ("stray-key", "stray-nokey"):
+        assert "Receiving:" not in _log(deployment.process(name))
+
+
+def test_a_supernode_killed_mid_round_does_not_stop_the_run(deployment: Deployment, tmp_path):
+    victim = deployment.process("supernode-2")
+    victim_id = deployment.node_ids["supernode-2"]
+    already = _log(victim).count("Receiving: train message")
+    cmd = _run_command(tmp_path, "killed", "fraction-evaluate=0.0")
+    output = tmp_path / "flwr-run.log"
+    with output.open("w") as out:
+        run = subprocess.Popen(cmd, env=deployment.client_env(), stdout=out, stderr=out)
+    try:
+        deadline = time.monotonic() + 300
+        while _log(victim).count("Receiving: train message") == already:
+            assert run.poll() is None, output.read_text()
+            assert time.monotonic() < deadline, "supernode-2 never received its train message"
+            time.sleep(0.2)
+        # The node (and its ClientApp) dies while it trains, before it can reply. The
+        # SuperLink notices the missing heartbeats (2 x 30 s in flwr 1.42) and answers the
+        # pending message with a "Node Unavailable" error reply.
+        kill_tree(victim)
+        assert not victim.is_running()
+        run.wait(timeout=400)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    log = output.read_text()
+    assert run.returncode == 0, log
+    # Flower's error reply for a dead node comes from the SuperLink (src node 1), so the
+    # reason is in the log as "Node Unavailable"; the reply validation in front of the
+    # strategy names the node that did not answer.
+    assert "Node Unavailable" in log, log
+    assert "Received 2 results" in log, log
+    assert any(str(victim_id) in line for line in log.splitlines() if "WARNING" in line), log
+    results = _results(tmp_path, "killed", log)
+    assert [r["round"] for r in results["rounds"]] == [0, 1, 2]
+    first, second = results["rounds"][1], results["rounds"][2]
+    assert {c["partition-id"] for c in first["clients"]} == {0, 1}
+    assert "Node Unavailable" in json.dumps(first["failures"])
+    # The next round samples only the nodes still online.
+    assert {c["partition-id"] for c in second["clients"]} == {0, 1}
+    assert not second["failures"]

@@ -1,0 +1,1 @@
+"""Deployment runtime: certificates, node keys and local SuperLink/SuperNode processes."""
