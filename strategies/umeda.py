@@ -18,10 +18,12 @@ from flwr.common import log
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg
 
+from strategies.validation import ReplyRules, with_validation
 from umeda_flwr.aggregation import (
     KERNEL_AGGREGATIONS,
     RESIDUALS,
     aggregate_kernels,
+    array_values,
     modality_aware_average,
 )
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
@@ -49,6 +51,9 @@ class UmedaStrategy(FedAvg):
         weighted mean of the out-of-subspace part of the updates.
     aggregator
         The Diff-GNO aggregator (kept across rounds); built with defaults if None.
+    validation
+        Reply rules (:mod:`strategies.validation`) checked before aggregation; None leaves
+        it to the caller (the ServerApp validates every strategy with the run's rules).
     **fedavg_kwargs
         Sampling and record-key arguments of :class:`flwr.serverapp.strategy.FedAvg`.
 
@@ -63,6 +68,7 @@ class UmedaStrategy(FedAvg):
         eta_s: float = 1.0,
         residual: str = "drop",
         aggregator: DiffGNOAggregator | None = None,
+        validation: ReplyRules | None = None,
         **fedavg_kwargs: Any,
     ) -> None:
         super().__init__(**fedavg_kwargs)
@@ -86,6 +92,8 @@ class UmedaStrategy(FedAvg):
         self.residual = residual
         self.aggregator = aggregator or DiffGNOAggregator(len(self.kernel_keys) * rank * rank)
         self._global: dict[str, np.ndarray] | None = None
+        if validation is not None:
+            with_validation(self, validation)
 
     def summary(self) -> None:
         """Log the strategy's settings, Flower style."""
@@ -108,7 +116,7 @@ class UmedaStrategy(FedAvg):
         self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
     ) -> Iterable[Message]:
         """Remember the global model, then sample and configure like FedAvg."""
-        self._global = {k: v.numpy() for k, v in arrays.items()}
+        self._global = {k: array_values(v) for k, v in arrays.items()}
         missing = [k for k in self.kernel_keys if k not in self._global]
         if missing:
             raise ValueError(f"global model lacks kernel blocks {missing}")
@@ -124,7 +132,9 @@ class UmedaStrategy(FedAvg):
         if self._global is None:
             raise RuntimeError("aggregate_train called before configure_train")
         contents = [m.content for m in valid]
-        states = [{k: v.numpy() for k, v in c[self.arrayrecord_key].items()} for c in contents]
+        states = [
+            {k: array_values(v) for k, v in c[self.arrayrecord_key].items()} for c in contents
+        ]
         trained = [self._trained_keys(c, states[i]) for i, c in enumerate(contents)]
         weights = [
             float(c.metric_records[next(iter(c.metric_records))][self.weighted_by_key])
