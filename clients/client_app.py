@@ -6,11 +6,15 @@ beside it (DESIGN.md 3.8), and metrics weighted by ``num-examples``. With
 ``privacy.mechanism`` set, the update ``local - global`` of the trained keys is clipped and
 noised here, on the client (SP-DP or isotropic), before it leaves the node; untrained keys
 are sent back exactly as received. The client's privacy ledger lives in
-``context.state`` and a round that would exceed its budget is refused with an error reply.
+``context.state`` and a round that would exceed its budget is refused with an error reply;
+in a resumed run (fresh ``context.state``) it starts from the release count the server sends.
+A node whose data cannot be used (load error, empty split, non-finite values) replies with an
+error naming its partition and the problem instead of crashing.
 """
 
 from __future__ import annotations
 
+import json
 from functools import lru_cache
 from logging import WARNING
 
@@ -28,27 +32,56 @@ from flwr.app import (
 from flwr.clientapp import ClientApp
 from flwr.common import log
 
+from strategies.baselines import (
+    GLOBAL_PREFIX,
+    KEEP_LOCAL_MODEL,
+    SCAFFOLD_C,
+    SCAFFOLD_DELTA_C,
+    TRAIN_ON_UNION,
+    UNION_STEPS,
+)
+from umeda_flwr.checkpoint import PRIOR_RELEASES_KEY
 from umeda_flwr.config import UmedaConfig
-from umeda_flwr.data.federation import load_client, num_actions
+from umeda_flwr.data.federation import load_client, load_global, num_actions
 from umeda_flwr.data.partition import ClientData
+from umeda_flwr.data.types import SensingData
 from umeda_flwr.nn.model import UmedaModel, build_model, feature_seed, kernel_keys, trained_keys
 from umeda_flwr.privacy.accounting import Calibration, ClientAccountant
 from umeda_flwr.privacy.spdp import dp_generator, privatize_update, scope_warning, signal_basis
-from umeda_flwr.training import TensorData, evaluate, to_tensors, train_local
+from umeda_flwr.training import (
+    TensorData,
+    evaluate,
+    evaluate_groups,
+    local_gradient,
+    to_tensors,
+    train_local,
+    train_pooled,
+)
 
 app = ClientApp()
 LEDGER_RECORD = "privacy"
+# context.state records of the baselines: the `local` client's own model, SCAFFOLD's c_i.
+LOCAL_MODEL_RECORD = "local-model"
+CONTROL_RECORD = "scaffold-ci"
 # Error code of a reply refused because the client's privacy budget is spent.
 BUDGET_EXHAUSTED = 9001
+# Error code of a reply refused because this node's data cannot be used.
+DATA_UNUSABLE = 9002
 
 
 @app.train()
 def train(msg: Message, context: Context) -> Message:
     """Train the received global model on the local split for ``local-steps`` steps."""
     cfg = UmedaConfig.from_run_config(context.run_config)
-    local, train_set, _ = _local_data(cfg, *_partition(context))
+    try:
+        local, train_set, _ = _usable_data(cfg, context, "train")
+    except UnusableData as err:
+        log(WARNING, "%s", err)
+        return Message(Error(code=DATA_UNUSABLE, reason=str(err)), reply_to=msg)
     server_round = int(msg.content["config"].get("server-round", 0))
-    accountant = _ledger(context, cfg) if cfg.privacy.mechanism != "none" else None
+    accountant = None
+    if cfg.privacy.mechanism != "none":
+        accountant = _ledger(context, cfg, msg.content["config"], local.profile.partition_id)
     if accountant is not None and accountant.would_exceed():
         reason = (
             f"privacy budget spent: epsilon {accountant.epsilon_spent():.3f} of "
@@ -58,19 +91,43 @@ def train(msg: Message, context: Context) -> Message:
         log(WARNING, "Client %d: %s", local.profile.partition_id, reason)
         return Message(Error(code=BUDGET_EXHAUSTED, reason=reason), reply_to=msg)
     received = msg.content["arrays"].to_torch_state_dict()
-    model = _model(cfg, received, server_round)
+    config = msg.content["config"]
+    keep_local = bool(config.get(KEEP_LOCAL_MODEL, False))
+    model = _model(cfg, _own_model(context, keep_local) or received, server_round)
+    correction, control = None, None
+    if SCAFFOLD_C in msg.content.array_records:
+        correction, control = _scaffold(msg.content[SCAFFOLD_C], context, model, train_set)
     seed = np.random.SeedSequence([cfg.seed, local.profile.partition_id, server_round])
-    result = train_local(
-        model,
-        train_set,
-        steps=cfg.local_steps,
-        batch_size=cfg.batch_size,
-        lr=cfg.lr,
-        weight_decay=cfg.weight_decay,
-        generator=torch.Generator().manual_seed(int(seed.generate_state(1)[0])),
-    )
+    generator = torch.Generator().manual_seed(int(seed.generate_state(1)[0]))
+    modalities = local.profile.sensors.modalities
+    if config.get(TRAIN_ON_UNION, False):  # the centralized oracle's one trainer
+        data, modalities = _union_data(cfg, _partition(context)[1])
+        optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        steps = int(config.get(UNION_STEPS, cfg.local_steps))
+        result = train_pooled(
+            model,
+            data,
+            steps=steps,
+            batch_size=cfg.batch_size,
+            optimizer=optimizer,
+            generator=generator,
+        )
+    else:
+        result = train_local(
+            model,
+            train_set,
+            steps=cfg.local_steps,
+            batch_size=cfg.batch_size,
+            lr=cfg.lr,
+            weight_decay=cfg.weight_decay,
+            generator=generator,
+            proximal_mu=float(config.get("proximal-mu", 0.0)),  # FedProx sends it
+            correction=correction,
+        )
     state = model.state_dict()
-    keys = trained_keys(state.keys(), local.profile.sensors.modalities)
+    if keep_local:
+        context.state[LOCAL_MODEL_RECORD] = ArrayRecord(state)
+    keys = trained_keys(state.keys(), modalities)
     metrics = {"train-loss": result.loss, "num-examples": result.num_examples}
     if accountant is not None:
         stream = (local.profile.partition_id, server_round)
@@ -90,6 +147,8 @@ def train(msg: Message, context: Context) -> Message:
             ),
         }
     )
+    if control is not None:
+        content[SCAFFOLD_DELTA_C] = ArrayRecord(control)
     return Message(content=content, reply_to=msg)
 
 
@@ -97,15 +156,69 @@ def train(msg: Message, context: Context) -> Message:
 def evaluate_local(msg: Message, context: Context) -> Message:
     """Evaluate the received global model on the local held-out split."""
     cfg = UmedaConfig.from_run_config(context.run_config)
-    local, _, test_set = _local_data(cfg, *_partition(context))
-    server_round = int(msg.content["config"].get("server-round", 0))
-    model = _model(cfg, msg.content["arrays"].to_torch_state_dict(), server_round)
+    try:
+        local, _, test_set = _usable_data(cfg, context, "test")
+    except UnusableData as err:
+        log(WARNING, "%s", err)
+        return Message(Error(code=DATA_UNUSABLE, reason=str(err)), reply_to=msg)
+    config = msg.content["config"]
+    server_round = int(config.get("server-round", 0))
+    keep_local = bool(config.get(KEEP_LOCAL_MODEL, False))
+    received = msg.content["arrays"].to_torch_state_dict()
+    model = _model(cfg, _own_model(context, keep_local) or received, server_round)
     scores = evaluate(model, test_set)
+    if keep_local:
+        # No global model exists: the client's own model is also scored on the global set.
+        own = evaluate_groups(model, _global_tensors(cfg))
+        scores.update({GLOBAL_PREFIX + k: v for k, v in own.items()})
     metrics = MetricRecord({**scores, "num-examples": len(test_set)})
     info = ConfigRecord(
         {"partition-id": local.profile.partition_id, "profile": local.profile.profile}
     )
     return Message(content=RecordDict({"metrics": metrics, "client": info}), reply_to=msg)
+
+
+def _own_model(context: Context, keep_local: bool) -> dict[str, torch.Tensor] | None:
+    """The `local` baseline's own model from ``context.state``, if it keeps one yet."""
+    if keep_local and LOCAL_MODEL_RECORD in context.state.array_records:
+        return context.state[LOCAL_MODEL_RECORD].to_torch_state_dict()
+    return None
+
+
+def _scaffold(
+    server_c: ArrayRecord, context: Context, model: UmedaModel, train_set: TensorData
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """SCAFFOLD's gradient correction ``c - c_i`` and ``delta c_i``; stores the new ``c_i``.
+
+    Option I: ``c_i+`` is the mean gradient of the local data at the received model
+    (taken before training). Keys the data never reaches count as zero.
+    """
+    c = server_c.to_torch_state_dict()
+    old = {}
+    if CONTROL_RECORD in context.state.array_records:
+        old = context.state[CONTROL_RECORD].to_torch_state_dict()
+    correction = {k: v - old[k] if k in old else v for k, v in c.items()}
+    new = local_gradient(model, train_set)
+    delta = {
+        k: new.get(k, torch.zeros_like(c[k])) - old.get(k, torch.zeros_like(c[k]))
+        for k in c
+        if k in new or k in old
+    }
+    context.state[CONTROL_RECORD] = ArrayRecord(new)
+    return correction, delta
+
+
+@lru_cache(maxsize=1)
+def _union_data(cfg: UmedaConfig, num_partitions: int) -> tuple[list[TensorData], list[str]]:
+    """Every partition's training split, and every modality among them (the oracle's data)."""
+    clients = [load_client(cfg, pid, num_partitions) for pid in range(num_partitions)]
+    modalities = sorted({m for c in clients for m in c.profile.sensors.modalities})
+    return [to_tensors(c.train) for c in clients], modalities
+
+
+@lru_cache(maxsize=2)
+def _global_tensors(cfg: UmedaConfig) -> list[TensorData]:
+    return [to_tensors(data) for _, data in load_global(cfg)]
 
 
 def _partition(context: Context) -> tuple[int, int]:
@@ -118,12 +231,61 @@ def _partition(context: Context) -> tuple[int, int]:
         ) from None
 
 
-def _ledger(context: Context, cfg: UmedaConfig) -> ClientAccountant:
+def _ledger(
+    context: Context, cfg: UmedaConfig, config: ConfigRecord, partition_id: int
+) -> ClientAccountant:
     calibration = _calibration(cfg)
     if LEDGER_RECORD in context.state.config_records:
         text = str(context.state.config_records[LEDGER_RECORD]["ledger"])
         return ClientAccountant.from_json(calibration, text)
-    return ClientAccountant(calibration)
+    accountant = ClientAccountant(calibration)
+    # A resumed run starts clients afresh; the server hands over the releases it recorded.
+    prior = config.get(PRIOR_RELEASES_KEY, [])
+    if isinstance(prior, list) and 0 <= partition_id < len(prior) and int(prior[partition_id]):
+        ledger = json.loads(accountant.to_json())
+        ledger["releases"] = int(prior[partition_id])
+        accountant = ClientAccountant.from_json(calibration, json.dumps(ledger))
+    return accountant
+
+
+class UnusableData(Exception):
+    """A node's data cannot be used; the message names the partition and the problem."""
+
+
+def _usable_data(
+    cfg: UmedaConfig, context: Context, split: str
+) -> tuple[ClientData, TensorData, TensorData]:
+    """The node's data, or UnusableData (load error, empty or non-finite split).
+
+    A node started without its partition in the node config is misconfigured, not short of
+    data: that ValueError propagates (Flower turns it into an error reply).
+    """
+    partition_id, num_partitions = _partition(context)
+    try:
+        local, train_set, test_set = _local_data(cfg, partition_id, num_partitions)
+    except Exception as err:  # noqa: BLE001 - any load failure becomes this node's error reply
+        raise UnusableData(
+            f"partition {partition_id}: cannot load its data: {type(err).__name__}: {err}"
+        ) from err
+    data = local.train if split == "train" else local.test
+    problem = data_problem(data)
+    if problem is not None:
+        raise UnusableData(f"partition {partition_id}: {split} split unusable: {problem}")
+    return local, train_set, test_set
+
+
+def data_problem(data: SensingData) -> str | None:
+    """Why ``data`` cannot be trained or scored on (empty, non-finite), or None."""
+    if len(data) == 0:
+        return "it has no samples"
+    arrays = {**{f"input '{k}'": v for k, v in data.inputs.items()}, "pose": data.pose}
+    arrays["location"] = data.location
+    for name, value in arrays.items():
+        value = np.asarray(value)
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            bad = int(value.size - np.isfinite(value).sum())
+            return f"{bad} non-finite value(s) in {name}"
+    return None
 
 
 @lru_cache(maxsize=4)

@@ -11,8 +11,15 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 
-from flwr.serverapp.strategy import FedAvg, Strategy
+from flwr.serverapp.strategy import FedAdam, FedAvg, FedProx, Strategy
 
+from strategies.baselines import (
+    CentralizedStrategy,
+    LocalStrategy,
+    ScaffoldStrategy,
+    with_global_dtypes,
+    with_reply_order,
+)
 from strategies.umeda import UmedaStrategy
 from umeda_flwr.config import ConfigError, UmedaConfig
 from umeda_flwr.data.federation import num_actions
@@ -38,7 +45,7 @@ def register(name: str) -> Callable[[StrategyFactory], StrategyFactory]:
 
 @register("fedavg")
 def _fedavg(cfg: UmedaConfig) -> Strategy:
-    return FedAvg(**sampling_kwargs(cfg))
+    return with_reply_order(FedAvg(**sampling_kwargs(cfg)))
 
 
 @register("umeda")
@@ -66,6 +73,84 @@ def _umeda(cfg: UmedaConfig) -> Strategy:
         aggregator=aggregator,
         **sampling_kwargs(cfg),
     )
+
+
+@register("fedprox")
+def _fedprox(cfg: UmedaConfig) -> Strategy:
+    return with_reply_order(FedProx(proximal_mu=cfg.baseline.proximal_mu, **sampling_kwargs(cfg)))
+
+
+@register("fedadam")
+def _fedadam(cfg: UmedaConfig) -> Strategy:
+    strategy = FedAdam(
+        eta=cfg.baseline.server_lr, tau=cfg.baseline.server_tau, **sampling_kwargs(cfg)
+    )
+    return with_reply_order(with_global_dtypes(strategy))
+
+
+@register("scaffold")
+def _scaffold(cfg: UmedaConfig) -> Strategy:
+    model = build_model(cfg.model, num_actions=num_actions(cfg))
+    keys = [k for k, p in model.named_parameters() if p.requires_grad]
+    return ScaffoldStrategy(control_keys=keys, **sampling_kwargs(cfg))
+
+
+@register("local")
+def _local(cfg: UmedaConfig) -> Strategy:
+    return LocalStrategy(**sampling_kwargs(cfg))
+
+
+@register("centralized")
+def _centralized(cfg: UmedaConfig) -> Strategy:
+    strategy = CentralizedStrategy(local_steps=cfg.local_steps, **sampling_kwargs(cfg))
+    return with_reply_order(strategy)
+
+
+@register("dp-fedavg")
+def _dp_fedavg(cfg: UmedaConfig) -> Strategy:
+    # The noise is the clients' (privacy.* keys); the name promises it, so require it.
+    _require(
+        cfg.privacy.mechanism == "isotropic",
+        "privacy.mechanism",
+        "strategy 'dp-fedavg' needs privacy.mechanism='isotropic'",
+    )
+    return with_reply_order(FedAvg(**sampling_kwargs(cfg)))
+
+
+@register("umeda-no-sglt")
+def _umeda_no_sglt(cfg: UmedaConfig) -> Strategy:
+    _require(
+        cfg.model.gate == "none" or cfg.model.attention == "lat",
+        "model.gate",
+        "strategy 'umeda-no-sglt' (the LAT ablation) needs model.gate='none'",
+    )
+    return _umeda(cfg)
+
+
+@register("umeda-no-diffgno")
+def _umeda_no_diffgno(cfg: UmedaConfig) -> Strategy:
+    _require(
+        cfg.aggregation.kernel == "fedavg",
+        "aggregation.kernel",
+        "strategy 'umeda-no-diffgno' needs aggregation.kernel='fedavg'",
+    )
+    return _umeda(cfg)
+
+
+@register("umeda-no-spdp")
+def _umeda_no_spdp(cfg: UmedaConfig) -> Strategy:
+    _require(
+        cfg.privacy.mechanism == "none",
+        "privacy.mechanism",
+        "strategy 'umeda-no-spdp' needs privacy.mechanism='none'",
+    )
+    return _umeda(cfg)
+
+
+def _require(ok: bool, key: str, message: str) -> None:
+    # An ablation's name states its setting; a run config that contradicts it is a mistake.
+    if not ok:
+        raise ConfigError(key, message)
 
 
 def sampling_kwargs(cfg: UmedaConfig) -> dict[str, float | int]:

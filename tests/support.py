@@ -9,12 +9,24 @@ and environments, also when the test fails.
 from __future__ import annotations
 
 import os
-import signal
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+# The same process helpers `umeda experiment` uses to stop the SuperLinks it starts.
+from umeda_flwr.experiment import free_port, pids_mentioning, stop_processes_mentioning
+
+__all__ = [
+    "BIN",
+    "FLWR",
+    "ROOT",
+    "SMALL_RUN",
+    "flwr_environment",
+    "flwr_run",
+    "free_port",
+    "pids_mentioning",
+    "stop_processes_mentioning",
+]
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -25,43 +37,6 @@ SMALL_RUN = (
     "num-server-rounds=2 local-steps=3 batch-size=16 data.samples-per-client=40 "
     "data.global-test-samples=32 model.d-model=32 model.features=16"
 )
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def pids_mentioning(needle: str) -> list[int]:
-    """Pids of this user's processes whose command line or environment contains ``needle``."""
-    pids = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit() or int(proc.name) == os.getpid():
-            continue
-        try:
-            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-            environ = (proc / "environ").read_bytes().decode(errors="replace")
-        except OSError:
-            continue
-        if needle in cmdline or needle in environ:
-            pids.append(int(proc.name))
-    return pids
-
-
-def stop_processes_mentioning(needle: str, timeout: float = 10.0) -> None:
-    """SIGTERM, then SIGKILL, every process that mentions ``needle``; wait until gone."""
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        pids = pids_mentioning(needle)
-        for pid in pids:
-            try:
-                os.kill(pid, sig)
-            except ProcessLookupError:
-                pass
-        deadline = time.monotonic() + timeout
-        while pids and time.monotonic() < deadline and pids_mentioning(needle):
-            time.sleep(0.2)
 
 
 def flwr_environment(home: Path, *, pythonpath: list[Path] = ()) -> dict[str, str]:

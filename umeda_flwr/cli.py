@@ -14,6 +14,10 @@ from typing import Annotated
 import click
 import typer
 
+from umeda_flwr.commands.bench import bench_app
+from umeda_flwr.commands.data import data_app
+from umeda_flwr.commands.deploy import deploy_app
+from umeda_flwr.commands.experiment import experiment_app
 from umeda_flwr.privacy import accounting
 
 app = typer.Typer(
@@ -27,6 +31,10 @@ privacy_app = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(privacy_app, name="privacy")
+app.add_typer(experiment_app, name="experiment")
+app.add_typer(data_app, name="data")
+app.add_typer(deploy_app, name="deploy")
+app.add_typer(bench_app, name="bench")
 
 
 @privacy_app.command("plan")

@@ -9,10 +9,12 @@ and rejects a bad or unknown key before round 1 with a message that names it.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from umeda_flwr.aggregation import KERNEL_AGGREGATIONS, RESIDUALS
@@ -24,10 +26,15 @@ from umeda_flwr.privacy.spdp import MECHANISMS, SCOPES
 CLIENT_TYPES = ("A", "B", "C")
 
 FEATURE_REDRAW = ("fixed", "per-round")
+NORM_ACTIONS = ("drop", "clip")
+# The file a run folder's latest checkpoint lives in (umeda_flwr/checkpoint.py writes it).
+CHECKPOINT_FILE = "checkpoint.pt"
 DATASETS = ("synthetic", "mmfi")
 MMFI_PROTOCOLS = ("protocol1", "protocol2", "protocol3")
 MMFI_SPLITS = ("random", "cross-subject", "cross-scene", "manual")
 MMFI_CLIENTS = ("subject", "scene-sensor")
+# The MM-Fi streams the model reads (the keypoint folders rgb/infra* are not model inputs).
+MMFI_MODALITIES = ("wifi-csi", "lidar", "mmwave", "depth")
 
 
 class ConfigError(ValueError):
@@ -77,7 +84,8 @@ class MMFiConfig:
     ``protocol`` selects the actions (MM-Fi's protocol1 daily, protocol2 rehabilitation,
     protocol3 all); ``split`` how sequences are divided into train and test; ``clients``
     the natural federation (one client per subject, or per scene x sensor set);
-    ``split-file`` the TOML file of a ``manual`` split.
+    ``split-file`` the TOML file of a ``manual`` split; ``frame-stride`` keeps every k-th
+    usable frame of a sequence (MM-Fi's 10 Hz neighbours are nearly identical).
     """
 
     protocol: str = "protocol1"
@@ -85,6 +93,7 @@ class MMFiConfig:
     modalities: str = "wifi-csi,lidar,mmwave"
     clients: str = "subject"
     split_file: str = ""
+    frame_stride: int = 1
 
     def __post_init__(self) -> None:
         _check(
@@ -107,6 +116,12 @@ class MMFiConfig:
             "mmfi.modalities",
             f"must name at least one modality, got {self.modalities!r}",
         )
+        _check(
+            all(m in MMFI_MODALITIES for m in self.modality_list),
+            "mmfi.modalities",
+            f"must be a comma-separated list of {MMFI_MODALITIES}, got {self.modalities!r}",
+        )
+        _check(self.frame_stride >= 1, "mmfi.frame-stride", "must be >= 1")
         _check(
             self.split != "manual" or bool(self.split_file.strip()),
             "mmfi.split-file",
@@ -300,6 +315,46 @@ class PrivacyConfig:
 
 
 @dataclass(frozen=True)
+class ValidationConfig:
+    """Which client replies the server aggregates (run-config prefix ``validation.``).
+
+    ``min-valid-replies``: fewest valid train replies a round aggregates, else the previous
+    model is kept; ``max-update-norm``: flat bound on a reply's update norm (0: derived from
+    ``privacy.clip`` and the noise when DP is on, none otherwise); ``max-relative-update``:
+    bound on the update norm of keys DP does not cover, as a multiple of the global model's
+    norm (0: off); ``norm-action``: ``drop`` or ``clip`` an update beyond a bound.
+    """
+
+    min_valid_replies: int = 1
+    max_update_norm: float = 0.0
+    max_relative_update: float = 1.0
+    norm_action: str = "drop"
+
+    def __post_init__(self) -> None:
+        _check(
+            self.min_valid_replies >= 1,
+            "validation.min-valid-replies",
+            f"must be >= 1, got {self.min_valid_replies}",
+        )
+        _check(
+            self.max_update_norm >= 0.0,
+            "validation.max-update-norm",
+            f"must be >= 0 (0 = derived from privacy.clip and the noise), got "
+            f"{self.max_update_norm}",
+        )
+        _check(
+            self.max_relative_update >= 0.0,
+            "validation.max-relative-update",
+            f"must be >= 0 (0 = off), got {self.max_relative_update}",
+        )
+        _check(
+            self.norm_action in NORM_ACTIONS,
+            "validation.norm-action",
+            f"must be one of {NORM_ACTIONS}, got {self.norm_action!r}",
+        )
+
+
+@dataclass(frozen=True)
 class UmedaConfig:
     """Everything a run needs, parsed from ``[tool.flwr.app.config]``."""
 
@@ -325,6 +380,7 @@ class UmedaConfig:
     aggregation: AggregationConfig = field(default_factory=AggregationConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     privacy: PrivacyConfig = field(default_factory=PrivacyConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
 
     def __post_init__(self) -> None:
         _check(self.num_server_rounds >= 1, "num-server-rounds", "must be >= 1")
@@ -349,6 +405,12 @@ class UmedaConfig:
             f"must be one of {DATASETS}, got {self.dataset!r}",
         )
         _check(
+            self.dataset != "mmfi"
+            or (bool(self.mmfi_root.strip()) and Path(self.mmfi_root).expanduser().is_dir()),
+            "mmfi-root",
+            f"dataset = 'mmfi' needs mmfi-root to be an existing folder, got {self.mmfi_root!r}",
+        )
+        _check(
             self.diffusion.rank <= self.model.d_model,
             "diffusion.rank",
             f"{self.diffusion.rank} exceeds the kernel size model.d-model={self.model.d_model}",
@@ -357,6 +419,13 @@ class UmedaConfig:
             self.privacy.rank <= self.model.d_model,
             "privacy.rank",
             f"{self.privacy.rank} exceeds the kernel size model.d-model={self.model.d_model}",
+        )
+        _check(
+            self.validation.min_valid_replies <= self.min_available_nodes,
+            "validation.min-valid-replies",
+            f"{self.validation.min_valid_replies} exceeds min-available-nodes="
+            f"{self.min_available_nodes}: a run that starts with that many nodes could never "
+            "aggregate; must be in [1, min-available-nodes]",
         )
 
     def privacy_calibration(self) -> Calibration:
@@ -371,6 +440,30 @@ class UmedaConfig:
                 num_rounds=self.num_server_rounds, fraction_train=self.fraction_train
             ),
         )
+
+    def check_resume(self) -> Path | None:
+        """The checkpoint file ``resume`` names (None without ``resume``); server side only.
+
+        Clients parse the same run config on machines that do not hold the server's run
+        folder, so this check is not part of ``__post_init__``; the ServerApp calls it
+        before round 1.
+        """
+        if not self.resume.strip():
+            return None
+        folder = Path(self.resume).expanduser()
+        _check(
+            folder.is_dir(),
+            "resume",
+            f"must be the folder of an earlier run, but {str(folder)!r} is not a folder",
+        )
+        checkpoint = folder / CHECKPOINT_FILE
+        _check(
+            checkpoint.is_file(),
+            "resume",
+            f"{str(folder)!r} holds no {CHECKPOINT_FILE}; a run folder gets one after its "
+            "first completed round",
+        )
+        return checkpoint
 
     @classmethod
     def from_run_config(cls, run_config: Mapping[str, Any]) -> UmedaConfig:
@@ -428,6 +521,8 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(key, f"must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(key, f"must be a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -457,5 +552,6 @@ __all__ = [
     "DataConfig",
     "ModelConfig",
     "UmedaConfig",
+    "ValidationConfig",
     "run_config_keys",
 ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from logging import INFO, WARNING
 from typing import Any
 
@@ -12,11 +13,21 @@ from flwr.common import log
 from flwr.serverapp import Grid, ServerApp
 
 from strategies import build_strategy
+from strategies.validation import Drop, rules_from_config, with_validation
+from umeda_flwr.checkpoint import (
+    Checkpointer,
+    check_resumable,
+    load_checkpoint,
+    log_resume,
+    offset_rounds,
+    prior_releases_config,
+    restore_strategy_state,
+)
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.federation import load_client, load_global, num_actions
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.metering import MeteredGrid, RoundLog, instrument
-from umeda_flwr.nn.model import ModelOutput, build_model, feature_seed
+from umeda_flwr.nn.model import ModelOutput, build_model, feature_seed, kernel_keys
 from umeda_flwr.privacy.spdp import scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
 from umeda_flwr.training import (
@@ -34,24 +45,59 @@ GLOBAL_METRICS = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
 def main(grid: Grid, context: Context) -> None:
     """Run ``num-server-rounds`` rounds of the configured strategy and save everything."""
     cfg = UmedaConfig.from_run_config(context.run_config)
+    resume_from = cfg.check_resume()
+    checkpoint = load_checkpoint(resume_from) if resume_from else None
+    if checkpoint is not None:
+        check_resumable(checkpoint, cfg)
     strategy = build_strategy(cfg)
-    stem = time.strftime("%Y%m%d-%H%M%S-") + cfg.strategy.replace(":", "-").replace(".", "-")
-    recorder = RunRecorder(create_run_dir(cfg.output_dir, cfg.run_name, stem), cfg.to_run_config())
+    model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
+    rules = rules_from_config(cfg, model.state_dict(), kernel_keys(model.state_dict()))
+    if checkpoint is None:
+        stem = time.strftime("%Y%m%d-%H%M%S-") + cfg.strategy.replace(":", "-").replace(".", "-")
+        run_dir = create_run_dir(cfg.output_dir, cfg.run_name, stem)
+    else:
+        run_dir = resume_from.parent.resolve()
+    recorder = RunRecorder(run_dir, cfg.to_run_config())
     log(INFO, "UMEDA run folder: %s", recorder.run_dir)
     log_privacy(cfg)
 
-    model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
+    initial = ArrayRecord(model.state_dict())
+    train_config = ConfigRecord()
+    done = 0
+    if checkpoint is not None:
+        log_resume(checkpoint, cfg, run_dir)
+        restore_strategy_state(strategy, checkpoint.strategy_state)
+        recorder.rounds = list(checkpoint.rounds)
+        recorder.started -= checkpoint.elapsed_s
+        initial = ArrayRecord(checkpoint.arrays)
+        train_config = ConfigRecord(prior_releases_config(checkpoint.releases))
+        done = checkpoint.server_round
     round_log = RoundLog()
     evaluator = GlobalEvaluator(cfg, recorder, round_log)
-    result = instrument(strategy, round_log).start(
-        grid=MeteredGrid(grid, round_log),
-        initial_arrays=ArrayRecord(model.state_dict()),
-        num_rounds=cfg.num_server_rounds,
-        train_config=ConfigRecord(),
-        evaluate_config=ConfigRecord(),
-        evaluate_fn=evaluator,
+    # Validation outermost: the round's metrics, client entries and aggregation time cover
+    # only the replies that were aggregated; every dropped one is listed in `failures`.
+    nodes_at_start = len(list(grid.get_node_ids()))
+    validated = with_validation(
+        instrument(strategy, round_log), rules, on_drop=_drop_recorder(round_log)
     )
-    num_partitions = len(list(grid.get_node_ids()))
+    result = offset_rounds(validated, done).start(
+        grid=MeteredGrid(grid, round_log),
+        initial_arrays=initial,
+        num_rounds=cfg.num_server_rounds - done,
+        train_config=train_config,
+        evaluate_config=ConfigRecord(),
+        evaluate_fn=Checkpointer(
+            evaluator,
+            run_dir=run_dir,
+            strategy=strategy,
+            rounds=lambda: recorder.rounds,
+            elapsed=recorder.elapsed,
+            config=cfg.to_run_config(),
+            offset=done,
+        ),
+    )
+    # Nodes that died during the run are offline now but still count as partitions.
+    num_partitions = max(nodes_at_start, len(list(grid.get_node_ids())))
     final = {
         **{k: recorder.rounds[-1][k] for k in GLOBAL_METRICS},
         **{k: v for k, v in recorder.rounds[-1].items() if k.startswith("fed_")},
@@ -61,7 +107,7 @@ def main(grid: Grid, context: Context) -> None:
         "wall_s": recorder.elapsed(),
     }
     # A run in which no round aggregated anything still ends with a loadable model.
-    arrays = result.arrays if len(result.arrays) else ArrayRecord(model.state_dict())
+    arrays = result.arrays if len(result.arrays) else initial
     recorder.finish(final, arrays.to_torch_state_dict())
     log(
         INFO,
@@ -75,6 +121,15 @@ def main(grid: Grid, context: Context) -> None:
         final["top1"],
         recorder.run_dir,
     )
+
+
+def _drop_recorder(round_log: RoundLog) -> Callable[[Drop], None]:
+    """Put every dropped (or clipped) reply in the round's ``failures``."""
+
+    def record(drop: Drop) -> None:
+        round_log.failures.append(str(drop))
+
+    return record
 
 
 def log_privacy(cfg: UmedaConfig) -> None:

@@ -104,12 +104,28 @@ def train_local(
     lr: float = 1e-3,
     weight_decay: float = 1e-4,
     generator: torch.Generator,
+    proximal_mu: float = 0.0,
+    correction: dict[str, Tensor] | None = None,
 ) -> TrainResult:
-    """Run ``steps`` AdamW steps on mini-batches of ``data``; the model is updated in place."""
+    """Run ``steps`` AdamW steps on mini-batches of ``data``; the model is updated in place.
+
+    ``proximal_mu > 0`` adds FedProx's term ``mu/2 ||w - w_0||^2`` (``w_0``: the weights at
+    the call, i.e. the received global model) and ``correction`` adds SCAFFOLD's
+    ``c - c_i`` to the gradient of the parameter it names. Both touch only parameters that
+    the task loss reaches this step, so a tokenizer of a modality the client lacks stays
+    exactly as received (no weight decay either).
+    """
     if len(data) == 0:
         raise ValueError("cannot train on an empty dataset")
+    if proximal_mu < 0:
+        raise ValueError(f"proximal_mu must be >= 0, got {proximal_mu}")
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    named = dict(model.named_parameters())
+    anchor = {k: p.detach().clone() for k, p in named.items()} if proximal_mu > 0 else {}
+    unknown = sorted(set(correction or {}) - set(named))
+    if unknown:
+        raise ValueError(f"correction names no parameter of the model: {unknown[:3]}")
     order = torch.randperm(len(data), generator=generator)
     cursor, losses = 0, []
     size = min(batch_size, len(data))
@@ -122,9 +138,84 @@ def train_local(
         loss = task_loss(model(batch), pose, location, action)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        _adjust_gradients(named, anchor, proximal_mu, correction)
         optimizer.step()
+        # The task loss only (without the proximal term), comparable across strategies.
         losses.append(float(loss.detach()))
     return TrainResult(loss=float(np.mean(losses)), num_examples=len(data), steps=steps)
+
+
+@torch.no_grad()
+def _adjust_gradients(
+    named: dict[str, torch.nn.Parameter],
+    anchor: dict[str, Tensor],
+    proximal_mu: float,
+    correction: dict[str, Tensor] | None,
+) -> None:
+    """Add the proximal gradient ``mu (w - w_0)`` and the SCAFFOLD correction in place."""
+    for key, param in named.items():
+        if param.grad is None:
+            continue
+        if anchor:
+            param.grad.add_(param - anchor[key], alpha=proximal_mu)
+        if correction is not None and key in correction:
+            param.grad.add_(correction[key].to(param.grad))
+
+
+def local_gradient(
+    model: UmedaModel, data: TensorData, *, batch_size: int = 256
+) -> dict[str, Tensor]:
+    """Mean gradient of the task loss over all of ``data`` at the current weights.
+
+    SCAFFOLD's option-I control variate ``c_i = grad f_i(x)``; parameters the data never
+    reaches (a modality the client lacks) are absent from the result. The model's weights
+    are not changed.
+    """
+    if len(data) == 0:
+        raise ValueError("cannot take a gradient on an empty dataset")
+    model.train()
+    model.zero_grad(set_to_none=True)
+    for start in range(0, len(data), batch_size):
+        index = torch.arange(start, min(start + batch_size, len(data)))
+        batch, pose, location, action = data.take(index)
+        loss = task_loss(model(batch), pose, location, action) * (len(index) / len(data))
+        loss.backward()
+    grads = {k: p.grad.detach().clone() for k, p in model.named_parameters() if p.grad is not None}
+    model.zero_grad(set_to_none=True)
+    return grads
+
+
+def train_pooled(
+    model: UmedaModel,
+    datasets: list[TensorData],
+    *,
+    steps: int,
+    batch_size: int,
+    optimizer: torch.optim.Optimizer,
+    generator: torch.Generator,
+) -> TrainResult:
+    """Centralized training on the union of ``datasets`` (the oracle baseline).
+
+    Each step draws one dataset with probability proportional to its size and a batch
+    from it (datasets differ in sensors, so a batch never mixes them), which samples the
+    union uniformly per example. ``optimizer`` is the caller's, kept across calls.
+    """
+    sizes = torch.tensor([len(d) for d in datasets], dtype=torch.float64)
+    if not datasets or float(sizes.sum()) == 0:
+        raise ValueError("cannot train on an empty dataset")
+    model.train()
+    losses = []
+    for _ in range(steps):
+        data = datasets[int(torch.multinomial(sizes, 1, generator=generator))]
+        size = min(batch_size, len(data))
+        index = torch.randperm(len(data), generator=generator)[:size]
+        batch, pose, location, action = data.take(index)
+        loss = task_loss(model(batch), pose, location, action)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+    return TrainResult(loss=float(np.mean(losses)), num_examples=int(sizes.sum()), steps=steps)
 
 
 @torch.no_grad()
@@ -149,6 +240,52 @@ def evaluate(model: UmedaModel, data: TensorData, *, batch_size: int = 256) -> d
     out = predict(model, data, batch_size=batch_size)
     loss = float(task_loss(out, data.pose, data.location, data.action))
     return {"loss": loss, **task_metrics(out, data)}
+
+
+def evaluate_groups(model: UmedaModel, groups: list[TensorData]) -> dict[str, float]:
+    """Task metrics over the union of ``groups`` (sets that differ in sensors)."""
+    outs = [predict(model, g) for g in groups]
+    joined = ModelOutput(
+        pose=torch.cat([o.pose for o in outs]),
+        location=torch.cat([o.location for o in outs]),
+        action_logits=torch.cat([o.action_logits for o in outs]),
+    )
+    labels = TensorData(
+        batch=SensorBatch(inputs={}, masks={}, present={}),
+        pose=torch.cat([g.pose for g in groups]),
+        location=torch.cat([g.location for g in groups]),
+        action=torch.cat([g.action for g in groups]),
+    )
+    return task_metrics(joined, labels)
+
+
+def drop_modalities(data: TensorData, rate: float, *, generator: torch.Generator) -> TensorData:
+    """A copy of ``data`` in which each present stream of a sample is dropped with ``rate``.
+
+    Test-time missing modalities: a sample keeps at least one of its streams (one drawn at
+    random is restored if all were dropped), so a single-sensor sample is never touched.
+    """
+    if not 0.0 <= rate <= 1.0:
+        raise ValueError(f"rate must be in [0, 1], got {rate}")
+    names = sorted(data.batch.present)
+    if not names or rate == 0.0:
+        return data
+    present = torch.stack([data.batch.present[n] for n in names], dim=1)
+    keep = present & (torch.rand(present.shape, generator=generator) >= rate)
+    empty = present.any(1) & ~keep.any(1)
+    if bool(empty.any()):
+        # Restore one random present stream of each emptied sample.
+        scores = torch.rand(present.shape, generator=generator) * present
+        restore = torch.zeros_like(present)
+        restore[torch.arange(len(present)), scores.argmax(1)] = True
+        keep = keep | (restore & empty.unsqueeze(1))
+    b = data.batch
+    batch = SensorBatch(
+        inputs=b.inputs,
+        masks=b.masks,
+        present={n: keep[:, i] for i, n in enumerate(names)},
+    )
+    return TensorData(batch=batch, pose=data.pose, location=data.location, action=data.action)
 
 
 def task_metrics(out: ModelOutput, data: TensorData) -> dict[str, float]:

@@ -1,0 +1,331 @@
+"""`umeda experiment`: conf files, the run loop (with a fake runner), summaries, analyses."""
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomli_w
+import torch
+
+from umeda_flwr.config import UmedaConfig
+from umeda_flwr.experiment import (
+    SUMMARY_COLUMNS,
+    ExperimentError,
+    FlowerRunner,
+    app_defaults,
+    global_metrics,
+    load_experiment,
+    resolve,
+    rounds_to_target,
+    run_experiment,
+    summarize,
+    total_bytes,
+)
+from umeda_flwr.training import TensorData, drop_modalities
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+MAIN_METHODS = {
+    "centralized",
+    "local",
+    "fedavg",
+    "fedprox",
+    "fedadam",
+    "scaffold",
+    "dp-fedavg",
+    "umeda",
+    "umeda-no-sglt",
+    "umeda-no-diffgno",
+    "umeda-no-spdp",
+}
+
+
+@pytest.mark.parametrize("folder", sorted(p for p in CONF.iterdir() if p.is_dir()), ids=str)
+def test_every_conf_file_is_a_valid_run_config(folder):
+    experiment = load_experiment(folder)
+    defaults = app_defaults(ROOT)
+    for method in experiment.methods:
+        config = resolve(experiment, method, 1, defaults)
+        cfg = UmedaConfig.from_run_config(config)
+        assert cfg.seed == 1 and cfg.privacy.test_seed == 1
+        if method.x is not None:
+            assert method.series
+
+
+def test_main_has_every_method_with_three_seeds_and_states_privacy():
+    experiment = load_experiment(CONF / "main")
+    assert {m.name for m in experiment.methods} == MAIN_METHODS
+    assert experiment.seeds == 3 and experiment.supernodes == 12
+    for m in experiment.methods:
+        assert "privacy.mechanism" in m.overrides, m.name
+    defaults = app_defaults(ROOT)
+    configs = {m.name: resolve(experiment, m, 0, defaults) for m in experiment.methods}
+    for name in ("fedavg", "fedprox", "fedadam", "scaffold", "dp-fedavg", "local", "centralized"):
+        assert configs[name]["model.gate"] == "none", name
+    assert configs["umeda"]["privacy.mechanism"] == "spdp"
+    for key in ("privacy.epsilon", "privacy.clip", "privacy.scope", "privacy.calibration"):
+        assert configs["umeda"][key] == configs["dp-fedavg"][key], key
+    rounds = {c["num-server-rounds"] for c in configs.values()}
+    steps = {c["local-steps"] for c in configs.values()}
+    assert len(rounds) == 1 and len(steps) == 1  # one protocol for every method
+
+
+def test_a_bad_method_file_names_the_file_and_key(tmp_path):
+    (tmp_path / "bad.toml").write_text('model.gate = "medium"\n')
+    experiment = load_experiment(tmp_path)
+    with pytest.raises(ExperimentError, match=r"bad\.toml.*model\.gate"):
+        resolve(experiment, experiment.methods[0], 0, app_defaults(ROOT))
+
+
+def _record(mpjpe, top1, rmse, *, strategy="fedavg", rounds=((1, 150.0), (2, 90.0)), **cfg):
+    config = UmedaConfig.from_run_config({"strategy": strategy, **cfg}).to_run_config()
+    return {
+        "config": config,
+        "final": {
+            "mpjpe_mm": mpjpe,
+            "pa_mpjpe_mm": 100.0,
+            "top1": top1,
+            "loc_rmse_cm": rmse,
+            "fed_mpjpe_mm": mpjpe + 1,
+            "fed_loc_rmse_cm": rmse + 1,
+            "mean_predictor_mpjpe_mm": 1300.0,
+            "mean_predictor_loc_rmse_cm": 140.0,
+            "wall_s": 10.0,
+            "num_partitions": 12,
+        },
+        "rounds": [{"round": 0, "loc_rmse_cm": 400.0, "bytes_up": 0, "bytes_down": 0}]
+        + [
+            {"round": r, "loc_rmse_cm": v, "bytes_up": 1_000_000, "bytes_down": 2_000_000}
+            for r, v in rounds
+        ],
+    }
+
+
+def test_summary_mean_and_sample_std(tmp_path):
+    (tmp_path / "fedavg.toml").write_text('strategy = "fedavg"\n')
+    experiment = load_experiment(tmp_path)
+    runs = {"fedavg": [_record(500.0, 10.0, 60.0), _record(600.0, 20.0, 80.0)]}
+    (row,) = summarize(experiment, runs)
+    assert row["seeds"] == 2
+    assert row["mpjpe_mm_mean"] == pytest.approx(550.0)
+    assert row["mpjpe_mm_std"] == pytest.approx(np.std([500, 600], ddof=1))
+    assert row["top1_mean"] == pytest.approx(15.0)
+    assert row["loc_rmse_cm_std"] == pytest.approx(np.std([60, 80], ddof=1))
+    assert row["privacy"] == "none"
+    assert row["bytes_total_mb_mean"] == pytest.approx(6.0)
+    (single,) = summarize(experiment, {"fedavg": [_record(500.0, 10.0, 60.0)]})
+    assert single["mpjpe_mm_std"] == 0.0
+
+
+def test_local_runs_are_scored_by_their_clients_own_models():
+    record = _record(3800.0, 7.0, 390.0, strategy="local")
+    record["final"].update(
+        {
+            "fed_global-mpjpe_mm": 900.0,
+            "fed_global-top1": 12.0,
+            "fed_global-loc_rmse_cm": 100.0,
+            "fed_global-pa_mpjpe_mm": 130.0,
+        }
+    )
+    assert global_metrics(record) == {
+        "mpjpe_mm": 900.0,
+        "top1": 12.0,
+        "loc_rmse_cm": 100.0,
+        "pa_mpjpe_mm": 130.0,
+    }
+
+
+def test_rounds_and_bytes_to_target():
+    record = _record(1.0, 1.0, 1.0, rounds=((1, 150.0), (2, 120.0), (3, 99.0), (4, 80.0)))
+    assert rounds_to_target(record, 100.0) == 3
+    assert total_bytes(record, 3) == 9_000_000
+    assert rounds_to_target(record, 10.0) is None
+
+
+def _tensor_data(present):
+    n = len(next(iter(present.values())))
+    from umeda_flwr.nn.model import SensorBatch
+
+    return TensorData(
+        batch=SensorBatch(
+            inputs={k: torch.zeros(n, 2) for k in present},
+            masks={k: torch.ones(n, 2, dtype=torch.bool) for k in present},
+            present={k: torch.tensor(v) for k, v in present.items()},
+        ),
+        pose=torch.zeros(n, 17, 3),
+        location=torch.zeros(n, 2),
+        action=torch.zeros(n, dtype=torch.long),
+    )
+
+
+def test_drop_modalities_keeps_one_stream_and_leaves_single_sensor_samples():
+    present = {"lidar": [True] * 200 + [False] * 50, "mmwave": [True] * 200 + [True] * 50}
+    data = _tensor_data(present)
+    same = drop_modalities(data, 0.0, generator=torch.Generator().manual_seed(0))
+    assert same is data
+    for rate in (0.5, 1.0):
+        out = drop_modalities(data, rate, generator=torch.Generator().manual_seed(0))
+        keep = torch.stack([out.batch.present["lidar"], out.batch.present["mmwave"]], 1)
+        assert bool(keep.any(1).all())  # every sample keeps a stream
+        assert bool(keep[200:, 1].all()) and not bool(keep[200:, 0].any())  # single sensor
+        assert not bool((keep & ~torch.stack([data.batch.present[k] for k in present], 1)).any())
+    half = drop_modalities(data, 0.5, generator=torch.Generator().manual_seed(0))
+    both = int((half.batch.present["lidar"][:200] & half.batch.present["mmwave"][:200]).sum())
+    assert 20 < both < 80  # about a quarter of the two-stream samples keep both
+
+
+class FakeRunner:
+    """Stands in for `flwr run`: writes a results.json whose numbers depend on the seed."""
+
+    calls: list[str] = []
+
+    def __init__(self, app):
+        self.closed = False
+
+    def command(self, config_file, supernodes):
+        return ["flwr", "run", ".", "--run-config", str(config_file)]
+
+    def run(self, config_file, supernodes, log_file):
+        import tomllib
+
+        config = tomllib.loads(Path(config_file).read_text())
+        FakeRunner.calls.append(config["run-name"])
+        log_file.write_text("ok\n")
+        if config.get("lr") == 0.5:  # a method that crashes
+            return 1
+        run_dir = Path(config["output-dir"]) / config["run-name"]
+        run_dir.mkdir(parents=True)
+        record = _record(500.0 + config["seed"], 10.0, 60.0, strategy=config["strategy"])
+        record["config"] = config
+        (run_dir / "results.json").write_text(json.dumps(record))
+        return 0
+
+    def close(self):
+        pass
+
+
+def _experiment_folder(tmp_path, methods):
+    folder = tmp_path / "conf" / "demo"
+    folder.mkdir(parents=True)
+    (folder / "_experiment.toml").write_text(tomli_w.dumps({"supernodes": 12, "seeds": 2}))
+    for name, overrides in methods.items():
+        (folder / f"{name}.toml").write_text(tomli_w.dumps(overrides))
+    return folder
+
+
+def test_run_loop_resumes_forces_and_reuses(tmp_path):
+    folder = _experiment_folder(tmp_path, {"a": {"strategy": "fedavg"}, "b": {"lr": 0.002}})
+    out = tmp_path / "results" / "demo"
+    FakeRunner.calls = []
+    rows = run_experiment(
+        load_experiment(folder), out, app=ROOT, runner_factory=FakeRunner, echo=lambda s: None
+    )
+    # Seed-major order, one JSON per run, summary over both seeds.
+    assert FakeRunner.calls == ["a-seed0", "b-seed0", "a-seed1", "b-seed1"]
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [
+        "a-seed0.json",
+        "a-seed1.json",
+        "b-seed0.json",
+        "b-seed1.json",
+    ]
+    assert rows[0]["mpjpe_mm_mean"] == pytest.approx(500.5)
+    with (out / "summary.csv").open() as f:
+        table = list(csv.DictReader(f))
+    assert list(table[0]) == SUMMARY_COLUMNS and [r["method"] for r in table] == ["a", "b"]
+    # Present runs are skipped; --force reruns them.
+    FakeRunner.calls = []
+    run_experiment(
+        load_experiment(folder), out, app=ROOT, runner_factory=FakeRunner, echo=lambda s: None
+    )
+    assert FakeRunner.calls == []
+    run_experiment(
+        load_experiment(folder),
+        out,
+        app=ROOT,
+        methods=["a"],
+        seeds=1,
+        force=True,
+        runner_factory=FakeRunner,
+        echo=lambda s: None,
+    )
+    assert FakeRunner.calls == ["a-seed0"]
+    # A sibling experiment with the same method config reuses the stored run.
+    other = _experiment_folder(tmp_path / "x", {"a": {"strategy": "fedavg"}})
+    FakeRunner.calls = []
+    run_experiment(
+        load_experiment(other),
+        tmp_path / "results" / "other",
+        app=ROOT,
+        seeds=1,
+        runner_factory=FakeRunner,
+        echo=lambda s: None,
+    )
+    assert FakeRunner.calls == []
+    assert (tmp_path / "results" / "other" / "runs" / "a-seed0.json").is_file()
+
+
+def test_a_failing_run_does_not_stop_the_others(tmp_path):
+    folder = _experiment_folder(tmp_path, {"bad": {"lr": 0.5}, "good": {"strategy": "fedavg"}})
+    FakeRunner.calls = []
+    with pytest.raises(ExperimentError, match="bad-seed0"):
+        run_experiment(
+            load_experiment(folder),
+            tmp_path / "out",
+            app=ROOT,
+            seeds=1,
+            runner_factory=FakeRunner,
+            echo=lambda s: None,
+        )
+    assert FakeRunner.calls == ["bad-seed0", "good-seed0"]
+    assert (tmp_path / "out" / "runs" / "good-seed0.json").is_file()
+
+
+@pytest.mark.e2e
+def test_experiment_runs_scaffold_through_flwr_run_and_stops_its_superlink(tmp_path):
+    from tests.support import SMALL_RUN, pids_mentioning
+
+    folder = tmp_path / "conf" / "e2e"
+    folder.mkdir(parents=True)
+    base = dict(kv.split("=") for kv in SMALL_RUN.split())
+    (folder / "_base.toml").write_text("\n".join(f"{k} = {v}" for k, v in base.items()) + "\n")
+    (folder / "_experiment.toml").write_text('base = ["_base.toml"]\nsupernodes = 3\n')
+    (folder / "scaffold.toml").write_text(
+        'strategy = "scaffold"\nmodel.gate = "none"\nprivacy.mechanism = "none"\n'
+    )
+    homes = []
+
+    class Recording(FlowerRunner):
+        def __init__(self, app):
+            super().__init__(app, timeout=400)
+            homes.append(str(self.home))
+
+    out = tmp_path / "results" / "e2e"
+    lines = []
+    rows = run_experiment(
+        load_experiment(folder), out, app=ROOT, runner_factory=Recording, echo=lines.append
+    )
+    record = json.loads((out / "runs" / "scaffold-seed0.json").read_text())
+    assert record["config"]["strategy"] == "scaffold" and len(record["rounds"]) == 3
+    # SCAFFOLD's replies (two ArrayRecords) were aggregated in both rounds.
+    assert all(not r["failures"] for r in record["rounds"][1:]), record["rounds"]
+    assert record["rounds"][2]["mpjpe_mm"] != record["rounds"][1]["mpjpe_mm"]
+    assert rows[0]["seeds"] == 1 and rows[0]["mpjpe_mm_mean"] == record["final"]["mpjpe_mm"]
+    assert any("done in" in line for line in lines)
+    assert homes and not pids_mentioning(homes[0])
+
+
+def test_no_run_only_rewrites_the_summary(tmp_path):
+    folder = _experiment_folder(tmp_path, {"a": {"strategy": "fedavg"}})
+    FakeRunner.calls = []
+    rows = run_experiment(
+        load_experiment(folder),
+        tmp_path / "out",
+        app=ROOT,
+        run=False,
+        runner_factory=FakeRunner,
+        echo=lambda s: None,
+    )
+    assert FakeRunner.calls == [] and rows == []
+    assert (tmp_path / "out" / "summary.csv").is_file()
