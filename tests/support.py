@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from flwr.app import Metadata
+
 # The same process helpers `umeda experiment` uses to stop the SuperLinks it starts.
 from umeda_flwr.experiment import free_port, pids_mentioning, stop_processes_mentioning
 
@@ -25,6 +27,7 @@ __all__ = [
     "flwr_run",
     "free_port",
     "pids_mentioning",
+    "reply_metadata",
     "stop_processes_mentioning",
 ]
 
@@ -37,6 +40,21 @@ SMALL_RUN = (
     "num-server-rounds=2 local-steps=3 batch-size=16 data.samples-per-client=40 "
     "data.global-test-samples=32 model.d-model=32 model.features=16"
 )
+
+
+def reply_metadata(node_id: int, message_type: str = "train") -> Metadata:
+    """Metadata of a mock reply from ``node_id`` to the server, as the SuperLink fills it."""
+    return Metadata(
+        run_id=1,
+        message_id=f"m{node_id}",
+        src_node_id=node_id,
+        dst_node_id=0,
+        reply_to_message_id="",
+        group_id="1",
+        created_at=0.0,
+        ttl=60.0,
+        message_type=message_type,
+    )
 
 
 def flwr_environment(home: Path, *, pythonpath: list[Path] = ()) -> dict[str, str]:

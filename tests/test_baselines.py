@@ -12,7 +12,6 @@ from flwr.app import (
     Context,
     Message,
     MessageType,
-    Metadata,
     MetricRecord,
     RecordDict,
 )
@@ -33,6 +32,7 @@ from strategies.baselines import (
     in_reply_order,
     with_reply_order,
 )
+from tests.support import reply_metadata
 from umeda_flwr.config import ConfigError, UmedaConfig
 from umeda_flwr.data.partition import load_client_data
 from umeda_flwr.nn.model import build_model
@@ -53,17 +53,7 @@ def _cfg(**kw):
 
 
 def _metadata(node_id, message_type=MessageType.TRAIN):
-    return Metadata(
-        run_id=1,
-        message_id=f"m{node_id}",
-        src_node_id=node_id,
-        dst_node_id=0,
-        reply_to_message_id="",
-        group_id="1",
-        created_at=0.0,
-        ttl=60.0,
-        message_type=message_type,
-    )
+    return reply_metadata(node_id, message_type)
 
 
 def _reply(state, num_examples, node_id, partition_id, extra=None, metrics=None):

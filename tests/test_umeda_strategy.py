@@ -9,12 +9,12 @@ from flwr.app import (
     ConfigRecord,
     Message,
     MessageType,
-    Metadata,
     MetricRecord,
     RecordDict,
 )
 
 from strategies.umeda import UmedaStrategy
+from tests.support import reply_metadata
 from umeda_flwr.aggregation import aggregate_kernels, modality_aware_average
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator, project, singular_bases
 
@@ -41,18 +41,7 @@ def _reply(state, trained, num_examples, node_id):
             "trained": ConfigRecord({"keys": sorted(trained)}),
         }
     )
-    metadata = Metadata(
-        run_id=1,
-        message_id=f"m{node_id}",
-        src_node_id=node_id,
-        dst_node_id=0,
-        reply_to_message_id="",
-        group_id="1",
-        created_at=0.0,
-        ttl=60.0,
-        message_type=MessageType.TRAIN,
-    )
-    return Message(content=content, metadata=metadata)
+    return Message(content=content, metadata=reply_metadata(node_id, MessageType.TRAIN))
 
 
 def _strategy(**kw):

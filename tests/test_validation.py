@@ -14,7 +14,6 @@ from flwr.app import (
     Error,
     Message,
     MessageType,
-    Metadata,
     MetricRecord,
     RecordDict,
 )
@@ -31,6 +30,7 @@ from strategies.validation import (
     rules_from_config,
     with_validation,
 )
+from tests.support import reply_metadata
 from umeda_flwr.config import ConfigError, UmedaConfig
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
 from umeda_flwr.nn.model import build_model, kernel_keys
@@ -49,17 +49,7 @@ def _global():
 
 
 def _metadata(node_id, message_type=MessageType.TRAIN):
-    return Metadata(
-        run_id=1,
-        message_id=f"m{node_id}",
-        src_node_id=node_id,
-        dst_node_id=0,
-        reply_to_message_id="",
-        group_id="1",
-        created_at=0.0,
-        ttl=60.0,
-        message_type=message_type,
-    )
+    return reply_metadata(node_id, message_type)
 
 
 def _reply(node_id, state=None, *, metrics=None, partition=None, shift=0.1):
