@@ -22,6 +22,7 @@ from strategies.validation import ReplyRules, with_validation
 from umeda_flwr.aggregation import (
     KERNEL_AGGREGATIONS,
     RESIDUALS,
+    SPECTRAL_AGGREGATIONS,
     aggregate_kernels,
     array_values,
     modality_aware_average,
@@ -39,8 +40,10 @@ class UmedaStrategy(FedAvg):
     kernel_keys
         State keys of the kernel blocks ``theta_M`` (one ``d x d`` per SGLT layer).
     kernel_aggregation
-        ``"diffgno"`` (the paper) or ``"fedavg"`` (the "w/o Diff-GNO" ablation: kernels
-        are averaged like every other key).
+        ``"diffgno"`` (the paper), ``"top-r-mean"`` (Diff-GNO's spectral projection with
+        the weighted mean of the coefficients in place of the diffusion sample) or
+        ``"fedavg"`` (the "w/o Diff-GNO" ablation: kernels are averaged like every other
+        key).
     rank
         Rank ``r`` of the spectral projection; each client's state has
         ``len(kernel_keys) * r**2`` coordinates.
@@ -141,14 +144,15 @@ class UmedaStrategy(FedAvg):
             for c in contents
         ]
         other = [k for k in self._global if k not in set(self.kernel_keys)]
-        keys = other if self.kernel_aggregation == "diffgno" else list(self._global)
+        spectral = self.kernel_aggregation in SPECTRAL_AGGREGATIONS
+        keys = other if spectral else list(self._global)
         new = modality_aware_average(self._global, states, trained, weights, keys=keys)
-        if self.kernel_aggregation == "diffgno":
+        if spectral:
             kernels, _ = aggregate_kernels(
                 {k: self._global[k] for k in self.kernel_keys},
                 [{k: s[k] for k in self.kernel_keys} for s in states],
                 weights,
-                aggregator=self.aggregator,
+                aggregator=self.aggregator if self.kernel_aggregation == "diffgno" else None,
                 rank=self.rank,
                 eta_s=self.eta_s,
                 residual=self.residual,

@@ -197,3 +197,61 @@ def test_error_replies_are_skipped_and_the_round_goes_on():
     arrays, _ = s.aggregate_train(1, [ok[0], refused, ok[1]])
     # Assert
     np.testing.assert_allclose(arrays["head.b"].numpy(), g["head.b"] + 1.0, rtol=1e-6)
+
+
+def _random_clients(g, n, seed):
+    rng = np.random.default_rng(seed)
+    return [
+        {k: (g[k] + rng.normal(size=g[k].shape)).astype(np.float32) for k in KERNELS}
+        for _ in range(n)
+    ]
+
+
+def test_top_r_mean_is_the_weighted_mean_projected_by_an_explicit_svd():
+    # Prepare: the reference projects the example-weighted mean update onto the global
+    # kernel's top-r singular subspaces, with numpy's SVD (not the module's bases).
+    g = _global()
+    rank, weights = 2, [1.0, 2.0, 5.0]
+    clients = _random_clients(g, 3, seed=4)
+    w = np.asarray(weights) / sum(weights)
+    # Execute
+    out, report = aggregate_kernels(
+        {k: g[k] for k in KERNELS}, clients, weights, aggregator=None, rank=rank, eta_s=0.5
+    )
+    # Assert
+    for k in KERNELS:
+        U, _, Vt = np.linalg.svd(g[k].astype(np.float64))
+        P, Q = U[:, :rank] @ U[:, :rank].T, Vt[:rank].T @ Vt[:rank]
+        mean = sum(wi * (c[k] - g[k]) for wi, c in zip(w, clients, strict=True))
+        np.testing.assert_allclose(out[k], g[k] + 0.5 * P @ mean @ Q, atol=1e-5)
+    assert report.clients == 3
+
+
+def test_top_r_mean_plus_the_residual_is_fedavg_on_the_kernels():
+    g = _global()
+    clients = _random_clients(g, 4, seed=5)
+    weights = [3.0, 1.0, 1.0, 2.0]
+    out, _ = aggregate_kernels(
+        {k: g[k] for k in KERNELS}, clients, weights, aggregator=None, rank=3, residual="fedavg"
+    )
+    fedavg = modality_aware_average(
+        {k: g[k] for k in KERNELS}, clients, [set(KERNELS)] * 4, weights
+    )
+    for k in KERNELS:
+        np.testing.assert_allclose(out[k], fedavg[k], atol=1e-5)
+
+
+def test_strategy_top_r_mean_never_touches_the_diffusion_model():
+    # Prepare
+    s = _strategy(kernel_aggregation="top-r-mean")
+    before = [p.detach().clone() for p in s.aggregator.model.parameters()]
+    g = _global()
+    replies = [
+        _reply({**g, **c}, set(g), 10, n + 1) for n, c in enumerate(_random_clients(g, 3, 6))
+    ]
+    # Execute
+    arrays, _ = s.aggregate_train(1, replies)
+    # Assert: the kernels moved (inside the subspace), the score model did not train.
+    assert not np.allclose(arrays[KERNELS[0]].numpy(), g[KERNELS[0]])
+    after = list(s.aggregator.model.parameters())
+    assert all(torch.equal(a, b) for a, b in zip(before, after, strict=True))

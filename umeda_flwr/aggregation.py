@@ -9,7 +9,9 @@
   coefficients of one client are concatenated into one diffusion state (so layers never mix
   across clients, and one score model sees the joint law of all layers), the consensus is
   mapped back with ``U_r Theta* W_r^T``, optionally plus the weighted mean of the
-  out-of-subspace residual, and applied with server step ``eta_s``.
+  out-of-subspace residual, and applied with server step ``eta_s``. Without an aggregator
+  the consensus is the example-weighted mean of the states ("top-r-mean": the paper's
+  Table a_agg row that keeps Diff-GNO's projection and drops its diffusion).
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ from umeda_flwr.diffusion.diffgno import (
 )
 
 RESIDUALS = ("drop", "fedavg")
-KERNEL_AGGREGATIONS = ("diffgno", "fedavg")
+KERNEL_AGGREGATIONS = ("diffgno", "top-r-mean", "fedavg")
+SPECTRAL_AGGREGATIONS = ("diffgno", "top-r-mean")  # the ones that go through aggregate_kernels
 
 
 def modality_aware_average(
@@ -125,7 +128,7 @@ def aggregate_kernels(
     client_kernels: Sequence[Mapping[str, np.ndarray]],
     weights: Sequence[float],
     *,
-    aggregator: DiffGNOAggregator,
+    aggregator: DiffGNOAggregator | None,
     rank: int,
     eta_s: float = 1.0,
     residual: str = "drop",
@@ -134,6 +137,9 @@ def aggregate_kernels(
 
     ``global_kernels`` maps each layer's kernel key to its ``d x d`` global value; every
     client in ``client_kernels`` has all of them (every client trains the encoder).
+    ``aggregator=None`` takes the ``weights``-weighted mean of the states as the consensus
+    instead of a Diff-GNO sample; with ``residual="fedavg"`` that is exactly FedAvg on the
+    kernels, with ``"drop"`` it is FedAvg restricted to the top-r subspaces.
     """
     if residual not in RESIDUALS:
         raise ValueError(f"residual must be one of {RESIDUALS}, got {residual!r}")
@@ -141,7 +147,7 @@ def aggregate_kernels(
         raise ValueError("no client kernels to aggregate")
     # The server shares its cores with whatever else runs (Ray actors in a simulation);
     # small linear algebra is many times faster on one thread than on oversubscribed ones.
-    with torch_threads(aggregator.num_threads):
+    with torch_threads(1 if aggregator is None else aggregator.num_threads):
         keys = list(global_kernels)
         w = torch.as_tensor(np.asarray(weights, dtype=np.float64))
         w = (w / w.sum()).to(torch.float32)
@@ -155,7 +161,10 @@ def aggregate_kernels(
             deltas[key] = local - theta
         # One state per client: its per-layer coefficients side by side, (n, layers * r^2).
         states = torch.cat([project(deltas[k], *bases[k]) for k in keys], dim=1)
-        consensus = aggregator.aggregate(states)
+        if aggregator is None:
+            consensus = torch.mv(states.T, w)
+        else:
+            consensus = aggregator.aggregate(states)
         out, residual_sq = {}, 0.0
         for i, key in enumerate(keys):
             theta_star = consensus[i * rank * rank : (i + 1) * rank * rank]
