@@ -9,7 +9,9 @@ are sent back exactly as received. The client's privacy ledger lives in
 ``context.state`` and a round that would exceed its budget is refused with an error reply;
 in a resumed run (fresh ``context.state``) it starts from the release count the server sends.
 A node whose data cannot be used (load error, empty split, non-finite values) replies with an
-error naming its partition and the problem instead of crashing.
+error naming its partition and the problem instead of crashing. Under partial participation
+the server first asks every node for its partition ID (a query message), to sample
+reproducibly (umeda_flwr/sampling.py).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from umeda_flwr.data.types import SensingData
 from umeda_flwr.nn.model import UmedaModel, build_model, feature_seed, kernel_keys, trained_keys
 from umeda_flwr.privacy.accounting import Calibration, ClientAccountant
 from umeda_flwr.privacy.spdp import dp_generator, privatize_update, scope_warning, signal_basis
+from umeda_flwr.sampling import partition_query_reply
 from umeda_flwr.training import (
     TensorData,
     evaluate,
@@ -176,6 +179,16 @@ def evaluate_local(msg: Message, context: Context) -> Message:
         {"partition-id": local.profile.partition_id, "profile": local.profile.profile}
     )
     return Message(content=RecordDict({"metrics": metrics, "client": info}), reply_to=msg)
+
+
+@app.query()
+def report_partition(msg: Message, context: Context) -> Message:
+    """Tell the server this node's partition, so its client sampling is reproducible."""
+    try:
+        partition_id, num_partitions = _partition(context)
+    except ValueError as err:
+        return Message(Error(code=DATA_UNUSABLE, reason=str(err)), reply_to=msg)
+    return partition_query_reply(msg, partition_id, num_partitions)
 
 
 def _own_model(context: Context, keep_local: bool) -> dict[str, torch.Tensor] | None:

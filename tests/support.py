@@ -11,9 +11,13 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import uuid
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
-from flwr.app import Metadata
+from flwr.app import Context, Error, Message, Metadata, RecordDict
+from flwr.serverapp import Grid
 
 # The same process helpers `umeda experiment` uses to stop the SuperLinks it starts.
 from umeda_flwr.experiment import free_port, pids_mentioning, stop_processes_mentioning
@@ -21,6 +25,7 @@ from umeda_flwr.experiment import free_port, pids_mentioning, stop_processes_men
 __all__ = [
     "BIN",
     "FLWR",
+    "LocalGrid",
     "ROOT",
     "SMALL_RUN",
     "flwr_environment",
@@ -95,3 +100,73 @@ def flwr_run(
     if check:
         assert proc.returncode == 0, log
     return log
+
+
+class LocalGrid(Grid):
+    """A Grid that hands every message to ``client_fn(message, context)`` in this process.
+
+    Node ``node_ids[i]`` (default ``1000 + i``) holds partition ``i`` and keeps its Context
+    across rounds like a SuperNode. ``client_fn`` is normally the real ClientApp; an
+    exception becomes an error reply (as Flower does), and ``None`` means no reply.
+    """
+
+    def __init__(
+        self,
+        config: dict[str, Any],
+        num_nodes: int,
+        client_fn: Callable[[Message, Context], Message | None],
+        *,
+        node_ids: Sequence[int] | None = None,
+    ) -> None:
+        ids = list(node_ids) if node_ids is not None else [1000 + i for i in range(num_nodes)]
+        if len(ids) != num_nodes:
+            raise ValueError(f"{len(ids)} node ids for {num_nodes} nodes")
+        self.client_fn = client_fn
+        self.contexts = {
+            node: Context(
+                run_id=1,
+                node_id=node,
+                node_config={"partition-id": i, "num-partitions": num_nodes},
+                state=RecordDict(),
+                run_config=config,
+            )
+            for i, node in enumerate(ids)
+        }
+        self.sent: list[Message] = []
+
+    def partition(self, node_id: int) -> int:
+        """The partition that node ``node_id`` holds."""
+        return int(self.contexts[node_id].node_config["partition-id"])
+
+    def set_run(self, run: Any) -> None:
+        self._run = run
+
+    @property
+    def run(self) -> Any:
+        return None
+
+    def create_message(self, content, message_type, dst_node_id, group_id, ttl=None):
+        return Message(content=content, message_type=message_type, dst_node_id=dst_node_id)
+
+    def get_node_ids(self) -> list[int]:
+        return sorted(self.contexts)  # by node ID, as the SuperLink's database lists them
+
+    def push_messages(self, messages):
+        raise NotImplementedError
+
+    def pull_messages(self, message_ids):
+        raise NotImplementedError
+
+    def send_and_receive(self, messages, *, timeout=None):
+        replies = []
+        for msg in messages:
+            msg.metadata.__dict__["_message_id"] = uuid.uuid4().hex
+            self.sent.append(msg)
+            context = self.contexts[msg.metadata.dst_node_id]
+            try:
+                reply = self.client_fn(msg, context)
+            except Exception as err:  # what Flower does with a ClientApp exception
+                reply = Message(Error(code=1, reason=f"{type(err).__name__}: {err}"), reply_to=msg)
+            if reply is not None:
+                replies.append(reply)
+        return replies

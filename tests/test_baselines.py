@@ -16,7 +16,6 @@ from flwr.app import (
     RecordDict,
 )
 from flwr.serverapp.strategy import FedAdam, FedAvg, FedProx
-from flwr.supercore.task_identity import TaskIdentity
 
 from clients.client_app import CONTROL_RECORD, _scaffold
 from strategies import build_strategy
@@ -67,15 +66,6 @@ def _reply(state, num_examples, node_id, partition_id, extra=None, metrics=None)
     for name, arrays in (extra or {}).items():
         records[name] = ArrayRecord({k: Array(np.ascontiguousarray(v)) for k, v in arrays.items()})
     return Message(content=RecordDict(records), metadata=_metadata(node_id))
-
-
-@pytest.fixture
-def task_identity():
-    # Messages built by configure_train need a run id, as inside a ServerApp.
-    saved = (TaskIdentity._run_id, TaskIdentity._node_id, TaskIdentity._task_id)
-    TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = 1, 0, 1
-    yield
-    TaskIdentity._run_id, TaskIdentity._node_id, TaskIdentity._task_id = saved
 
 
 def _rec(state):

@@ -7,19 +7,18 @@ run can be compared with an uninterrupted one bit for bit.
 
 import json
 import math
-import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
 import tomllib
 import torch
-from flwr.app import Context, Error, Message, RecordDict
-from flwr.serverapp import Grid
+from flwr.app import Context, MessageType, RecordDict
 from flwr.serverapp.strategy import FedAdam
 from flwr.supercore.task_identity import TaskIdentity
 
 from clients import client_app
+from tests.support import LocalGrid
 from umeda_flwr import server_app
 from umeda_flwr.checkpoint import (
     PRIOR_RELEASES_KEY,
@@ -79,59 +78,8 @@ def task_identity():
     TaskIdentity._run_id, TaskIdentity._node_id, TaskIdentity._task_id = saved
 
 
-class LocalGrid(Grid):
-    """A Grid that hands every message to `client_fn(message, context)` in this process."""
-
-    def __init__(self, config, num_nodes=3, client_fn=None):
-        self.client_fn = client_fn or client_app.app
-        self.contexts = {
-            1000 + i: Context(
-                run_id=1,
-                node_id=1000 + i,
-                node_config={"partition-id": i, "num-partitions": num_nodes},
-                state=RecordDict(),
-                run_config=config,
-            )
-            for i in range(num_nodes)
-        }
-        self.sent = []
-
-    def set_run(self, run):
-        self._run = run
-
-    @property
-    def run(self):
-        return None
-
-    def create_message(self, content, message_type, dst_node_id, group_id, ttl=None):
-        return Message(content=content, message_type=message_type, dst_node_id=dst_node_id)
-
-    def get_node_ids(self):
-        return list(self.contexts)
-
-    def push_messages(self, messages):
-        raise NotImplementedError
-
-    def pull_messages(self, message_ids):
-        raise NotImplementedError
-
-    def send_and_receive(self, messages, *, timeout=None):
-        replies = []
-        for msg in messages:
-            msg.metadata.__dict__["_message_id"] = uuid.uuid4().hex
-            self.sent.append(msg)
-            context = self.contexts[msg.metadata.dst_node_id]
-            try:
-                reply = self.client_fn(msg, context)
-            except Exception as err:  # what Flower does with a ClientApp exception
-                reply = Message(Error(code=1, reason=f"{type(err).__name__}: {err}"), reply_to=msg)
-            if reply is not None:
-                replies.append(reply)
-        return replies
-
-
-def run_server(config, num_nodes=3, client_fn=None):
-    grid = LocalGrid(config, num_nodes, client_fn)
+def run_server(config, num_nodes=3, client_fn=None, node_ids=None):
+    grid = LocalGrid(config, num_nodes, client_fn or client_app.app, node_ids=node_ids)
     context = Context(run_id=1, node_id=0, node_config={}, state=RecordDict(), run_config=config)
     server_app.main(grid, context)
     return grid
@@ -149,26 +97,38 @@ def _same_scores(a, b):
 
 
 @pytest.mark.parametrize(
-    ("rounds", "extra"),
+    ("rounds", "extra", "num_nodes"),
     [
-        (3, {}),
-        (2, {"privacy.mechanism": "spdp", "privacy.test-seed": 5, "privacy.epsilon": 8.0}),
+        (3, {}, 3),
+        (2, {"privacy.mechanism": "spdp", "privacy.test-seed": 5, "privacy.epsilon": 8.0}, 3),
+        # 2 of 5 clients per round; the resumed SuperLink gives the nodes new IDs.
+        (3, {"fraction-train": 0.4}, 5),
     ],
-    ids=["umeda-3-vs-2+1", "umeda-spdp-2-vs-1+1"],
+    ids=["umeda-3-vs-2+1", "umeda-spdp-2-vs-1+1", "umeda-sampled-3-vs-2+1"],
 )
-def test_resumed_run_ends_exactly_like_an_uninterrupted_one(tmp_path, rounds, extra):
+def test_resumed_run_ends_exactly_like_an_uninterrupted_one(tmp_path, rounds, extra, num_nodes):
     # Prepare: an uninterrupted run, and a run of the same seeds stopped one round early.
     base = {"output-dir": str(tmp_path), **extra}
-    run_server(run_config(**base, **{"num-server-rounds": rounds, "run-name": "whole"}))
-    run_server(run_config(**base, **{"num-server-rounds": rounds - 1, "run-name": "part"}))
+    whole_cfg = run_config(**base, **{"num-server-rounds": rounds, "run-name": "whole"})
+    run_server(whole_cfg, num_nodes)
+    run_server(
+        run_config(**base, **{"num-server-rounds": rounds - 1, "run-name": "part"}), num_nodes
+    )
     part = tmp_path / "part"
     stopped = load_checkpoint(part / CHECKPOINT_FILE)
     assert stopped.server_round == rounds - 1
     assert stopped.strategy_state["diffgno"]["rounds"] == rounds - 1
     # Execute: resume the shorter run to the full length.
-    grid = run_server(run_config(**base, **{"num-server-rounds": rounds, "resume": str(part)}))
+    # New node IDs, in another order than the partitions (the first run's are in order).
+    new_ids = [7_000_000 + 17 * int(r) for r in np.random.default_rng(1).permutation(num_nodes)]
+    grid = run_server(
+        run_config(**base, **{"num-server-rounds": rounds, "resume": str(part)}),
+        num_nodes,
+        node_ids=new_ids,
+    )
     # Assert: clients were asked for the last round only, under its true number ...
-    assert {int(m.content["config"]["server-round"]) for m in grid.sent} == {rounds}
+    sent = [m for m in grid.sent if m.metadata.message_type != MessageType.QUERY]
+    assert {int(m.content["config"]["server-round"]) for m in sent} == {rounds}
     # ... the last round changed the model (so equality below is not trivial) ...
     whole_model = torch.load(tmp_path / "whole" / "model.pt")
     assert not all(torch.equal(whole_model[k], stopped.arrays[k]) for k in whole_model)
@@ -182,7 +142,13 @@ def test_resumed_run_ends_exactly_like_an_uninterrupted_one(tmp_path, rounds, ex
     assert _same_scores(whole["rounds"], resumed["rounds"])
     for key in ("mpjpe_mm", "top1", "loc_rmse_cm", "rounds"):
         assert whole["final"][key] == resumed["final"][key], key
-    if extra:
+    trained = [
+        [sorted(c["partition-id"] for c in r["clients"] if c["phase"] == "train") for r in x]
+        for x in (whole["rounds"][1:], resumed["rounds"][1:])
+    ]
+    assert trained[0] == trained[1]
+    assert {len(t) for t in trained[0]} == {max(1, int(num_nodes * base.get("fraction-train", 1)))}
+    if "privacy.mechanism" in extra:
         # The resumed clients continued their privacy ledgers: same cumulative epsilon.
         assert whole["rounds"][-1]["epsilon"] == resumed["rounds"][-1]["epsilon"]
         assert resumed["rounds"][-1]["epsilon"] > resumed["rounds"][1]["epsilon"]
@@ -265,7 +231,7 @@ def test_prior_releases_count_train_replies_with_epsilon():
 def test_client_starts_its_ledger_from_the_servers_release_count():
     # Prepare: a fresh client context and a train message that says partition 0 released 3x.
     config = run_config(**{"privacy.mechanism": "spdp", "privacy.test-seed": 1})
-    grid = LocalGrid(config, num_nodes=1)
+    grid = LocalGrid(config, 1, client_app.app)
     cfg = UmedaConfig.from_run_config(config)
     ledger = client_app._ledger(
         grid.contexts[1000], cfg, RecordDict({"c": _cfg_record({PRIOR_RELEASES_KEY: [3]})})["c"], 0

@@ -6,6 +6,7 @@ every process it spawned is stopped at the end, also when a test fails.
 """
 
 import json
+import random
 import subprocess
 
 import pytest
@@ -18,6 +19,7 @@ from tests.support import (
     flwr_run,
     stop_processes_mentioning,
 )
+from umeda_flwr.sampling import sampling_seed
 
 pytestmark = pytest.mark.e2e
 
@@ -97,3 +99,24 @@ def test_bad_config_stops_before_round_one(flwr_env, tmp_path):
     assert "model.gate" in log
     assert "[ROUND 1" not in log
     assert not any(tmp_path.iterdir())
+
+
+def test_partial_participation_trains_the_partitions_the_seed_says(flwr_env, tmp_path):
+    # Prepare: what the seed promises (sampling.py): Flower's random.sample of 2 of the 4
+    # partitions in partition order, `random` seeded per phase and round. Node IDs are new
+    # random numbers in every run: without the ordering this passes by chance, 1 time in 36.
+    seed = 5
+    expected = []
+    for server_round in (1, 2):
+        random.seed(sampling_seed(seed, "train", server_round))
+        expected.append(sorted(random.sample(range(4), 2)))
+    # Execute
+    log = _flwr_run(flwr_env, tmp_path, "sampled", f"seed={seed} fraction-train=0.5", 4)
+    # Assert
+    results = json.loads((tmp_path / "sampled" / "results.json").read_text())
+    trained = [
+        sorted(c["partition-id"] for c in r["clients"] if c["phase"] == "train")
+        for r in results["rounds"][1:]
+    ]
+    assert trained == expected, log
+    assert "4 nodes ordered by partition ID" in log

@@ -428,6 +428,10 @@ class UmedaConfig:
             "aggregate; must be in [1, min-available-nodes]",
         )
 
+    def samples_clients(self) -> bool:
+        """Whether rounds train or evaluate only a sample of the nodes."""
+        return self.fraction_train < 1.0 or 0.0 < self.fraction_evaluate < 1.0
+
     def privacy_calibration(self) -> Calibration:
         """The clients' noise calibration for this run (releases planned from the sampling)."""
         p = self.privacy

@@ -17,6 +17,8 @@ from flwr.app import Message, RecordDict
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import Strategy
 
+from umeda_flwr.grid import GridProxy
+
 
 def content_bytes(content: RecordDict) -> int:
     """Payload bytes of a message's records (arrays, metrics, configs)."""
@@ -53,32 +55,12 @@ class RoundLog:
         return out
 
 
-class MeteredGrid(Grid):
+class MeteredGrid(GridProxy):
     """A Grid that counts bytes down (server to nodes) and up (replies) into a RoundLog."""
 
     def __init__(self, grid: Grid, log: RoundLog) -> None:
-        self._grid = grid
+        super().__init__(grid)
         self._log = log
-
-    def set_run(self, run: Any) -> None:  # noqa: D102
-        self._grid.set_run(run)
-
-    @property
-    def run(self) -> Any:  # noqa: D102
-        return self._grid.run
-
-    def create_message(  # noqa: D102
-        self,
-        content: RecordDict,
-        message_type: str,
-        dst_node_id: int,
-        group_id: str,
-        ttl: float | None = None,
-    ) -> Message:
-        return self._grid.create_message(content, message_type, dst_node_id, group_id, ttl)
-
-    def get_node_ids(self) -> Iterable[int]:  # noqa: D102
-        return self._grid.get_node_ids()
 
     def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:  # noqa: D102
         messages = list(messages)

@@ -30,6 +30,7 @@ from umeda_flwr.metering import MeteredGrid, RoundLog, instrument
 from umeda_flwr.nn.model import ModelOutput, build_model, feature_seed, kernel_keys
 from umeda_flwr.privacy.spdp import scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
+from umeda_flwr.sampling import PartitionOrderedGrid, query_partitions, with_seeded_sampling
 from umeda_flwr.training import (
     mean_predictor_metrics,
     predict,
@@ -80,8 +81,12 @@ def main(grid: Grid, context: Context) -> None:
     validated = with_validation(
         instrument(strategy, round_log), rules, on_drop=_drop_recorder(round_log)
     )
-    result = offset_rounds(validated, done).start(
-        grid=MeteredGrid(grid, round_log),
+    metered = MeteredGrid(grid, round_log)
+    if cfg.samples_clients():
+        # Sampled rounds train a subset: make which one a function of the seed (sampling.py).
+        metered = PartitionOrderedGrid(metered, query_partitions(grid))
+    result = offset_rounds(with_seeded_sampling(validated, cfg.seed), done).start(
+        grid=metered,
         initial_arrays=initial,
         num_rounds=cfg.num_server_rounds - done,
         train_config=train_config,
