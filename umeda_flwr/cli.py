@@ -1,7 +1,8 @@
 """The ``umeda`` command: sub-commands around a UMEDA-on-Flower run.
 
 ``umeda privacy plan`` shows the SP-DP noise that a privacy target calls for (paper
-Eq. dp_calib, DESIGN.md 3.7) before a run is started.
+Eq. dp_calib, DESIGN.md 3.7) before a run is started; ``umeda spectrum RUN_DIR`` shows the
+singular-value spectra the SGLT gate sees in a trained model.
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict
+from pathlib import Path
 from typing import Annotated
 
 import click
@@ -99,6 +101,38 @@ def privacy_plan(
         f"epsilon total     {epsilon_total:.6g}  after {releases} releases at delta="
         f"{delta:g} (RDP, no amplification by sampling)",
     ]
+    typer.echo("\n".join(lines))
+
+
+@app.command("spectrum")
+def spectrum(
+    run_dir: Annotated[
+        Path, typer.Argument(help="A finished run folder (results.json, model.pt).")
+    ],
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print one JSON object instead of text.")
+    ] = False,
+) -> None:
+    """Relative singular values s_i/s_1 of the model's SGLT kernels on the global set."""
+    from umeda_flwr.spectrum import spectrum_report
+
+    try:
+        report = spectrum_report(run_dir)
+    except (FileNotFoundError, ValueError) as err:
+        typer.echo(f"Error: {err}", err=True)
+        raise typer.Exit(1) from None
+    if as_json:
+        typer.echo(json.dumps(report))
+        return
+    lines = [
+        f"{report['run']}: gate {report['gate']!r}, {report['kernels']} kernels "
+        f"(samples x layers x heads) of width {report['width']}, s_i / s_1:",
+    ]
+    for name, row in report["quantiles"].items():
+        lines.append(f"  {name:<4} " + " ".join(f"{x:.3f}" for x in row[:8]))
+    lines.append("hard gate at tau keeps on average (s_1 included); share with s_2/s_1 <= tau:")
+    for tau, kept in report["hard_gate_kept_mean"].items():
+        lines.append(f"  tau {tau:<5} {kept:6.2f}   {report['rank_one_share'][tau]:6.1%}")
     typer.echo("\n".join(lines))
 
 
