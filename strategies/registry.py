@@ -23,8 +23,6 @@ from strategies.baselines import (
 from strategies.umeda import UmedaStrategy
 from umeda_flwr.config import ConfigError, UmedaConfig
 from umeda_flwr.data.federation import num_actions
-from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
-from umeda_flwr.diffusion.sde import VESDE
 from umeda_flwr.nn.model import build_model, kernel_keys
 
 StrategyFactory = Callable[[UmedaConfig], Strategy]
@@ -52,18 +50,7 @@ def _fedavg(cfg: UmedaConfig) -> Strategy:
 def _umeda(cfg: UmedaConfig) -> Strategy:
     keys = kernel_keys(build_model(cfg.model, num_actions=num_actions(cfg)).state_dict())
     diff = cfg.diffusion
-    aggregator = DiffGNOAggregator(
-        len(keys) * diff.rank**2,
-        width=diff.width,
-        finetune_steps=diff.finetune_steps,
-        lr=diff.lr,
-        consensus=diff.consensus,
-        num_samples=diff.num_samples,
-        denoise_t=diff.denoise_t,
-        steps=diff.steps,
-        sde=VESDE(diff.sigma_min, diff.sigma_max),
-        seed=cfg.seed,
-    )
+    aggregator = diff.aggregator(len(keys) * diff.rank**2, seed=cfg.seed)
     return UmedaStrategy(
         kernel_keys=keys,
         kernel_aggregation=cfg.aggregation.kernel,

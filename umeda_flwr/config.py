@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from umeda_flwr.aggregation import KERNEL_AGGREGATIONS, RESIDUALS
-from umeda_flwr.diffusion.diffgno import CONSENSUS
+from umeda_flwr.diffusion.diffgno import CONSENSUS, DiffGNOAggregator
+from umeda_flwr.diffusion.sde import VESDE
 from umeda_flwr.nn.attention import ATTENTION_KINDS, GATE_MODES
 from umeda_flwr.privacy.accounting import CALIBRATIONS, Calibration, calibrate, planned_releases
 from umeda_flwr.privacy.spdp import MECHANISMS, SCOPES
@@ -247,6 +248,21 @@ class DiffusionConfig:
     consensus: str = "denoise-mean"
     num_samples: int = 16
     denoise_t: float = 0.3
+
+    def aggregator(self, dim: int, seed: int) -> DiffGNOAggregator:
+        """A fresh Diff-GNO aggregator of ``dim``-dimensional states with these settings."""
+        return DiffGNOAggregator(
+            dim,
+            width=self.width,
+            finetune_steps=self.finetune_steps,
+            lr=self.lr,
+            consensus=self.consensus,
+            num_samples=self.num_samples,
+            denoise_t=self.denoise_t,
+            steps=self.steps,
+            sde=VESDE(self.sigma_min, self.sigma_max),
+            seed=seed,
+        )
 
     def __post_init__(self) -> None:
         _check(self.rank >= 1, "diffusion.rank", "must be >= 1")

@@ -24,8 +24,6 @@ import numpy as np
 from umeda_flwr.aggregation import aggregate_kernels
 from umeda_flwr.bench.timing import environment, interleaved, resolve_device
 from umeda_flwr.config import DiffusionConfig
-from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
-from umeda_flwr.diffusion.sde import VESDE
 
 CLIENTS = (10, 40, 100)
 RANKS = (8, 16)
@@ -60,22 +58,6 @@ class _Federation:
         return out
 
 
-def _aggregator(dim: int, seed: int) -> DiffGNOAggregator:
-    cfg = DiffusionConfig()
-    return DiffGNOAggregator(
-        dim,
-        width=cfg.width,
-        finetune_steps=cfg.finetune_steps,
-        lr=cfg.lr,
-        consensus=cfg.consensus,
-        num_samples=cfg.num_samples,
-        denoise_t=cfg.denoise_t,
-        steps=cfg.steps,
-        sde=VESDE(cfg.sigma_min, cfg.sigma_max),
-        seed=seed,
-    )
-
-
 def time_aggregation(
     *,
     clients: int,
@@ -92,7 +74,7 @@ def time_aggregation(
     Sampling and building the participants' kernels is not timed.
     """
     fed = _Federation(d, layers, population, seed)
-    aggregator = _aggregator(layers * rank * rank, seed)
+    aggregator = DiffusionConfig().aggregator(layers * rank * rank, seed)
     pending: list[list[dict[str, np.ndarray]]] = []
 
     def prepare() -> None:
@@ -211,7 +193,7 @@ def run(
             "consensus": cfg.consensus,
             "steps": cfg.steps,
             "num_samples": cfg.num_samples,
-            "aggregator_threads": _aggregator(1, 0).num_threads,
+            "aggregator_threads": cfg.aggregator(1, 0).num_threads,
             "targets": {"aggregate_s_max_at_40_clients_rank_16": 0.25, "flat_in_population": True},
             **environment(resolve_device("cpu")),
         },
