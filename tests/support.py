@@ -28,6 +28,7 @@ __all__ = [
     "LocalGrid",
     "ROOT",
     "SMALL_RUN",
+    "TINY_RUN",
     "flwr_environment",
     "flwr_run",
     "free_port",
@@ -45,6 +46,18 @@ SMALL_RUN = (
     "num-server-rounds=2 local-steps=3 batch-size=16 data.samples-per-client=40 "
     "data.global-test-samples=32 model.d-model=32 model.features=16"
 )
+# A run config to evaluate in unit tests (3 partitions): a tiny model, 16 samples a client,
+# 16 global held-out samples (one per scene and profile); clients 0 and 1 sit in E01 and
+# client 2 in E02, so E03 and E04 have no training data.
+TINY_RUN = {
+    "model.d-model": 16,
+    "model.heads": 2,
+    "model.layers": 1,
+    "model.features": 8,
+    "data.samples-per-client": 16,
+    "data.global-test-samples": 16,
+    "data.client-types": "A,B",
+}
 
 
 def reply_metadata(node_id: int, message_type: str = "train") -> Metadata:

@@ -92,12 +92,22 @@ def _record(mpjpe, top1, rmse, *, strategy="fedavg", rounds=((1, 150.0), (2, 90.
             "fed_loc_rmse_cm": rmse + 1,
             "mean_predictor_mpjpe_mm": 1300.0,
             "mean_predictor_loc_rmse_cm": 140.0,
+            "scene_mean_predictor_mpjpe_mm": 1200.0,
+            "scene_mean_predictor_loc_rmse_cm": 130.0,
+            # Per-profile scores (the summaries ignore them).
+            "profiles": {"B": {"mpjpe_mm": mpjpe, "n": 4, "mean_predictor_mpjpe_mm": 1300.0}},
             "wall_s": 10.0,
             "num_partitions": 12,
         },
         "rounds": [{"round": 0, "loc_rmse_cm": 400.0, "bytes_up": 0, "bytes_down": 0}]
         + [
-            {"round": r, "loc_rmse_cm": v, "bytes_up": 1_000_000, "bytes_down": 2_000_000}
+            {
+                "round": r,
+                "loc_rmse_cm": v,
+                "bytes_up": 1_000_000,
+                "bytes_down": 2_000_000,
+                "profiles": {"B": {"loc_rmse_cm": v, "n": 4}},
+            }
             for r, v in rounds
         ],
     }

@@ -6,7 +6,7 @@ import json
 import tomllib
 import torch
 
-from umeda_flwr.results import RunRecorder, create_run_dir
+from umeda_flwr.results import CSV_COLUMNS, RunRecorder, create_run_dir, plot_curves
 
 
 def test_run_dirs_never_overwrite(tmp_path):
@@ -48,3 +48,63 @@ def test_non_finite_values_become_null(tmp_path):
     rec = RunRecorder(create_run_dir(tmp_path, "nan", "s"), {})
     rec.add_round({"round": 0, "mpjpe_mm": float("nan")})
     assert json.loads((rec.run_dir / "results.json").read_text())["rounds"][0]["mpjpe_mm"] is None
+
+
+def _round(r, profiles):
+    return {
+        "round": r,
+        "mpjpe_mm": 300.0 - r,
+        "top1": 10.0,
+        "loc_rmse_cm": 50.0,
+        "train_loss": 1.0,
+        "profiles": {
+            p: {"mpjpe_mm": 100.0 * i + r, "pa_mpjpe_mm": 90.0, "top1": 5.0, "loc_rmse_cm": 9.0}
+            for i, p in enumerate(profiles)
+        },
+    }
+
+
+def test_csv_has_the_columns_of_every_profile_in_the_rounds(tmp_path):
+    rec = RunRecorder(create_run_dir(tmp_path, "p", "s"), {})
+    rec.add_round({"round": 0, "mpjpe_mm": 400.0})  # a round without profiles (older runs)
+    rec.add_round(_round(1, ["A-wifi", "B"]))
+    rec.add_round(_round(2, ["A-wifi", "B", "mmfi-only"]))
+    with open(rec.run_dir / "metrics.csv") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    header = reader.fieldnames
+    assert header[: len(CSV_COLUMNS)] == list(CSV_COLUMNS)
+    assert header[len(CSV_COLUMNS) :] == [
+        f"{p}.{m}"
+        for p in ("A-wifi", "B", "mmfi-only")
+        for m in ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
+    ]
+    assert [row["B.mpjpe_mm"] for row in rows] == ["", "101.0", "102.0"]
+    assert [row["mmfi-only.top1"] for row in rows] == ["", "", "5.0"]
+    assert rows[0]["train_loss"] == "" and rows[1]["A-wifi.loc_rmse_cm"] == "9.0"
+
+
+def test_curves_draw_every_profile_and_both_references(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)
+    rounds = [_round(r, ["A-wifi", "A-lidar", "B", "C"]) for r in range(3)]
+    final = {
+        "mean_predictor_mpjpe_mm": 1300.0,
+        "scene_mean_predictor_mpjpe_mm": 1200.0,
+        "mean_predictor_loc_rmse_cm": 140.0,
+        "scene_mean_predictor_loc_rmse_cm": 130.0,
+    }
+    plot_curves(rounds, tmp_path / "curves.png", final=final)
+    assert (tmp_path / "curves.png").stat().st_size > 1000
+    mpjpe, top1, rmse, loss = figures[0].axes
+    profiles = ["A-wifi", "A-lidar", "B", "C"]
+    references = ["mean predictor", "per-scene mean"]
+    for ax in (mpjpe, rmse):
+        labels = ax.get_legend_handles_labels()[1]
+        assert labels == ["global held-out", *profiles, *references]
+    assert top1.get_legend_handles_labels()[1] == ["global held-out", *profiles]
+    b_line = mpjpe.get_lines()[3]
+    assert list(b_line.get_ydata()) == [200.0, 201.0, 202.0]
+    assert loss.get_legend() is None

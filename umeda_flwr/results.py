@@ -19,6 +19,8 @@ from typing import Any
 import tomli_w
 import torch
 
+from umeda_flwr.evaluation import SCORES
+
 # Columns of metrics.csv, in order; results.json holds everything.
 CSV_COLUMNS = (
     "round",
@@ -85,12 +87,43 @@ class RunRecorder:
         results = {"config": self.config, "final": self.final, "rounds": self.rounds}
         _atomic_write(self.run_dir / "results.json", json.dumps(_jsonable(results), indent=2))
         tmp = self.run_dir / "metrics.csv.tmp"
+        columns = csv_columns(self.rounds)
         with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+            writer = csv.DictWriter(f, fieldnames=columns)
             writer.writeheader()
             for entry in self.rounds:
-                writer.writerow({k: entry.get(k, "") for k in CSV_COLUMNS})
+                writer.writerow(csv_row(entry, columns))
         tmp.replace(self.run_dir / "metrics.csv")
+
+
+def profile_names(rounds: list[dict[str, Any]]) -> list[str]:
+    """The sensor profiles scored in any of ``rounds``, in the order they first appear."""
+    names: dict[str, None] = {}
+    for entry in rounds:
+        names.update(dict.fromkeys(entry.get("profiles") or {}))
+    return list(names)
+
+
+def csv_columns(rounds: list[dict[str, Any]]) -> list[str]:
+    """:data:`CSV_COLUMNS`, then ``<profile>.<score>`` for every profile in ``rounds``."""
+    return [
+        *CSV_COLUMNS,
+        *(f"{p}.{m}" for p in profile_names(rounds) for m in SCORES),
+    ]
+
+
+def csv_row(entry: Mapping[str, Any], columns: list[str]) -> dict[str, Any]:
+    """One round's values of ``columns`` ("" where the round has none)."""
+    profiles = entry.get("profiles") or {}
+    row = {}
+    for column in columns:
+        if column in CSV_COLUMNS:
+            value = entry.get(column)
+        else:
+            profile, score = column.rsplit(".", 1)
+            value = profiles.get(profile, {}).get(score)
+        row[column] = "" if value is None else value
+    return row
 
 
 def plot_curves(
@@ -98,7 +131,9 @@ def plot_curves(
 ) -> None:
     """Global MPJPE, top-1, localization RMSE and training loss over rounds.
 
-    With ``final``, the trivial predictor's MPJPE and RMSE are drawn as reference lines.
+    The first three panels also draw each sensor profile's curve (thin lines) and, with
+    ``final``, the mean predictor's and the per-scene mean predictor's MPJPE and RMSE as
+    reference lines.
     """
     import matplotlib
 
@@ -111,23 +146,38 @@ def plot_curves(
         ("loc_rmse_cm", "localization RMSE (cm)"),
         ("train_loss", "train loss"),
     ]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.2))
+    fed_key = {"mpjpe_mm": "fed_mpjpe_mm", "top1": "fed_top1", "loc_rmse_cm": "fed_loc_rmse_cm"}
+    references = [
+        ("mean_predictor", "mean predictor", ":"),
+        ("scene_mean_predictor", "per-scene mean", "-."),
+    ]
+    profiles = profile_names(rounds)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.6))
     for ax, (key, label) in zip(axes, panels, strict=True):
         points = [(r["round"], r[key]) for r in rounds if _finite(r.get(key))]
         if points:
             xs, ys = zip(*points, strict=True)
             ax.plot(xs, ys, marker="o", label="global held-out" if key != "train_loss" else None)
-        fed_key = {"mpjpe_mm": "fed_mpjpe_mm", "top1": "fed_top1", "loc_rmse_cm": "fed_loc_rmse_cm"}
         if key in fed_key:
             fed = [(r["round"], r[fed_key[key]]) for r in rounds if _finite(r.get(fed_key[key]))]
             if fed:
                 xs, ys = zip(*fed, strict=True)
                 ax.plot(xs, ys, marker="s", linestyle="--", label="clients' held-out")
-            ax.legend(fontsize=7)
-        reference = (final or {}).get(f"mean_predictor_{key}")
-        if _finite(reference):
-            ax.axhline(reference, color="grey", linestyle=":", label="mean predictor")
-            ax.legend(fontsize=7)
+            for profile in profiles:
+                curve = [
+                    (r["round"], r["profiles"][profile][key])
+                    for r in rounds
+                    if _finite(((r.get("profiles") or {}).get(profile) or {}).get(key))
+                ]
+                if curve:
+                    xs, ys = zip(*curve, strict=True)
+                    ax.plot(xs, ys, linewidth=0.9, alpha=0.8, label=profile)
+            for prefix, name, style in references:
+                reference = (final or {}).get(f"{prefix}_{key}")
+                if _finite(reference):
+                    ax.axhline(reference, color="grey", linestyle=style, label=name)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=6)
         ax.set_xlabel("round")
         ax.set_title(label, fontsize=10)
         ax.grid(alpha=0.3)

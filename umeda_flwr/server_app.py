@@ -7,7 +7,6 @@ from collections.abc import Callable
 from logging import INFO, WARNING
 from typing import Any
 
-import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context, MetricRecord
 from flwr.common import log
 from flwr.serverapp import Grid, ServerApp
@@ -25,18 +24,14 @@ from umeda_flwr.checkpoint import (
 )
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.federation import load_client, load_global, num_actions
-from umeda_flwr.data.types import SensingData
+from umeda_flwr.evaluation import Estimates, HeldOut, Labels, Report, reference_scores, score
+from umeda_flwr.evaluation import merge as merge_reports
 from umeda_flwr.metering import MeteredGrid, RoundLog, instrument
-from umeda_flwr.nn.model import ModelOutput, build_model, feature_seed, kernel_keys
+from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys
 from umeda_flwr.privacy.spdp import scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
 from umeda_flwr.sampling import PartitionOrderedGrid, query_partitions, with_seeded_sampling
-from umeda_flwr.training import (
-    mean_predictor_metrics,
-    predict,
-    task_metrics,
-    to_tensors,
-)
+from umeda_flwr.training import predict, to_tensors
 
 app = ServerApp()
 GLOBAL_METRICS = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
@@ -103,10 +98,16 @@ def main(grid: Grid, context: Context) -> None:
     )
     # Nodes that died during the run are offline now but still count as partitions.
     num_partitions = max(nodes_at_start, len(list(grid.get_node_ids())))
+    last = recorder.rounds[-1]
+    # The last round's scores per profile, both references beside them (and overall).
+    report = merge_reports(
+        {"profiles": last.get("profiles", {})}, evaluator.references(num_partitions)
+    )
     final = {
-        **{k: recorder.rounds[-1][k] for k in GLOBAL_METRICS},
-        **{k: v for k, v in recorder.rounds[-1].items() if k.startswith("fed_")},
-        **evaluator.mean_predictor(num_partitions),
+        **{k: last[k] for k in GLOBAL_METRICS},
+        **{k: v for k, v in last.items() if k.startswith("fed_")},
+        **report["overall"],
+        "profiles": report["profiles"],
         "rounds": cfg.num_server_rounds,
         "num_partitions": num_partitions,
         "wall_s": recorder.elapsed(),
@@ -116,13 +117,16 @@ def main(grid: Grid, context: Context) -> None:
     recorder.finish(final, arrays.to_torch_state_dict())
     log(
         INFO,
-        "UMEDA done in %.1f s: MPJPE %.1f mm (mean predictor %.1f), loc RMSE %.1f cm "
-        "(mean predictor %.1f), top-1 %.1f %%. Results: %s",
+        "UMEDA done in %.1f s: MPJPE %.1f mm (mean predictor %.1f, per-scene mean %.1f), "
+        "loc RMSE %.1f cm (mean predictor %.1f, per-scene mean %.1f), top-1 %.1f %%. "
+        "Results: %s",
         final["wall_s"],
         final["mpjpe_mm"],
         final["mean_predictor_mpjpe_mm"],
+        final["scene_mean_predictor_mpjpe_mm"],
         final["loc_rmse_cm"],
         final["mean_predictor_loc_rmse_cm"],
+        final["scene_mean_predictor_loc_rmse_cm"],
         final["top1"],
         recorder.run_dir,
     )
@@ -166,58 +170,47 @@ class GlobalEvaluator:
         self.recorder = recorder
         self.round_log = round_log
         self.groups = load_global(cfg)
-        # Labels only: the inputs stay per group (they differ in sensors); the joined labels
-        # are scored every round, so they are converted to tensors once.
-        self.test = SensingData.concat([_labels_only(data) for _, data in self.groups])
-        self.test_labels = to_tensors(self.test)
+        # Labels joined once, with each sensor profile's rows; the inputs stay per group
+        # (they differ in sensors).
+        self.held = HeldOut.from_groups(self.groups)
         self.tensors = [to_tensors(data) for _, data in self.groups]
         self.model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
 
     def __call__(self, server_round: int, arrays: ArrayRecord) -> MetricRecord:
-        """Evaluate ``arrays``, log the round's line and append it to the results."""
+        """Evaluate ``arrays``, log the round's lines and append it to the results."""
         self.model.load_state_dict(arrays.to_torch_state_dict())
         self.model.redraw_features(
             feature_seed(self.cfg.seed, self.cfg.model.feature_redraw, server_round)
         )
-        scores = self.evaluate()
-        entry: dict[str, Any] = {"round": server_round, **scores, **self.round_log.flush()}
+        report = self.evaluate()
+        scores = {k: report["overall"][k] for k in GLOBAL_METRICS}
+        entry: dict[str, Any] = {
+            "round": server_round,
+            **scores,
+            "profiles": report["profiles"],
+            **self.round_log.flush(),
+        }
         entry["elapsed_s"] = self.recorder.elapsed()
         self.recorder.add_round(entry)
         log(INFO, "%s", format_round(entry, self.cfg.num_server_rounds))
+        if entry["profiles"]:
+            log(INFO, "%s", format_profiles(entry, self.cfg.num_server_rounds))
         return MetricRecord(scores)
 
-    def evaluate(self) -> dict[str, float]:
-        """Metrics over the whole global set (groups differ in sensors, so run per group)."""
-        outs = [predict(self.model, t) for t in self.tensors]
-        joined = ModelOutput(
-            pose=torch.cat([o.pose for o in outs]),
-            location=torch.cat([o.location for o in outs]),
-            action_logits=torch.cat([o.action_logits for o in outs]),
-        )
-        return task_metrics(joined, self.test_labels)
+    def evaluate(self) -> Report:
+        """Scores over the whole global set and per sensor profile (run per group)."""
+        return score(self.held, Estimates.join([predict(self.model, t) for t in self.tensors]))
 
-    def mean_predictor(self, num_partitions: int) -> dict[str, float]:
-        """The trivial predictor's errors: mean pose and location of all clients' training data."""
-        train = SensingData.concat(
+    def references(self, num_partitions: int) -> Report:
+        """The mean and per-scene mean predictors' errors, from all clients' training labels."""
+        # Labels only, one client at a time: no client's inputs stay in memory.
+        train = Labels.join(
             [
-                _labels_only(load_client(self.cfg, pid, num_partitions).train)
+                Labels.of(load_client(self.cfg, pid, num_partitions).train)
                 for pid in range(num_partitions)
             ]
         )
-        return mean_predictor_metrics(train, self.test)
-
-
-def _labels_only(data: SensingData) -> SensingData:
-    return SensingData(
-        inputs={},
-        masks={},
-        present={},
-        pose=data.pose,
-        action=data.action,
-        location=data.location,
-        scene=data.scene,
-        subject=data.subject,
-    )
+        return reference_scores(train, self.held)
 
 
 def format_round(entry: dict[str, Any], num_rounds: int) -> str:
@@ -238,4 +231,16 @@ def format_round(entry: dict[str, Any], num_rounds: int) -> str:
     )
 
 
-__all__ = ["GlobalEvaluator", "app", "format_round", "main"]
+def format_profiles(entry: dict[str, Any], num_rounds: int) -> str:
+    """The round's second line: MPJPE, loc RMSE and top-1 of each sensor profile."""
+    parts = [
+        f"{name} {p['mpjpe_mm']:.1f} / {p['loc_rmse_cm']:.1f} / {p['top1']:.1f}"
+        for name, p in entry["profiles"].items()
+    ]
+    return (
+        f"[round {entry['round']}/{num_rounds}] per profile, MPJPE mm / loc RMSE cm / top-1 %: "
+        + " | ".join(parts)
+    )
+
+
+__all__ = ["GlobalEvaluator", "app", "format_profiles", "format_round", "main"]

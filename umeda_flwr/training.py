@@ -297,13 +297,3 @@ def task_metrics(out: ModelOutput, data: TensorData) -> dict[str, float]:
         "top1": metrics.top1_percent(out.action_logits.cpu().numpy(), data.action.cpu().numpy()),
         "loc_rmse_cm": metrics.loc_rmse_cm(out.location.cpu().numpy(), data.location.cpu().numpy()),
     }
-
-
-def mean_predictor_metrics(train: SensingData, test: SensingData) -> dict[str, float]:
-    """Errors of the trivial predictor: the training set's mean pose and mean location."""
-    pose = np.broadcast_to(train.pose.mean(axis=0), test.pose.shape)
-    location = np.broadcast_to(train.location.mean(axis=0), test.location.shape)
-    return {
-        "mean_predictor_mpjpe_mm": metrics.mpjpe_mm(pose, test.pose),
-        "mean_predictor_loc_rmse_cm": metrics.loc_rmse_cm(location, test.location),
-    }

@@ -1,0 +1,230 @@
+"""Scores on the global held-out set per sensor profile, and the trivial references.
+
+Framework-free (numpy; no Flower, no torch import). The global set comes in groups of
+equal sensors named ``"<scene>/<profile>"`` (``"E02/A-lidar"``, ``"mmfi/B"``); an aggregate
+over all of them hides which sensors work (DESIGN.md 3.11), so every score is also given
+per profile, the groups of one profile in all scenes joined.
+
+Both :func:`score` and :func:`reference_scores` return a *report*, the shape that
+results.json and ``umeda evaluate --json`` store::
+
+    {"overall": {metric: value, ...}, "profiles": {profile: {metric: value, ...}, ...}}
+
+with profiles in the order they first appear in the groups. :func:`merge` joins the
+reports of the model and of the references entry by entry.
+
+The two references predict from the clients' training labels only:
+
+- the *mean predictor*: every sample gets the mean pose and mean location of all
+  clients' training data;
+- the *per-scene mean predictor*: a sample gets the mean pose and location of the training
+  data of its own scene (a scene without training data falls back to the global mean).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from umeda_flwr import metrics
+
+Report = dict[str, Any]
+
+#: The model's scores, in the order every table shows them.
+SCORES = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
+#: The references' scores (they predict no action, and PA-MPJPE of one fixed pose says little).
+REFERENCES = ("mean_predictor", "scene_mean_predictor")
+REFERENCE_SCORES = tuple(f"{r}_{m}" for r in REFERENCES for m in ("mpjpe_mm", "loc_rmse_cm"))
+
+
+def _array(x: Any) -> np.ndarray:
+    """A numpy view of an array or a (CPU or GPU) torch tensor."""
+    if hasattr(x, "detach"):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+@dataclass(frozen=True)
+class Labels:
+    """Labels of ``N`` samples: pose ``(N, 17, 3)`` m, location ``(N, 2)`` m, action, scene."""
+
+    pose: np.ndarray
+    location: np.ndarray
+    action: np.ndarray
+    scene: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.pose)
+
+    @classmethod
+    def of(cls, data: Any) -> Labels:
+        """The labels of anything with ``pose``, ``location``, ``action``, ``scene`` arrays."""
+        return cls(*(_array(getattr(data, k)) for k in ("pose", "location", "action", "scene")))
+
+    @classmethod
+    def join(cls, parts: Sequence[Any]) -> Labels:
+        """The labels of ``parts`` (e.g. :class:`SensingData`), concatenated in order."""
+        labels = [cls.of(p) for p in parts]
+        if not labels:
+            raise ValueError("no labels to join")
+        return cls(
+            *(np.concatenate([getattr(p, k) for p in labels]) for k in cls.__dataclass_fields__)
+        )
+
+    def take(self, rows: np.ndarray) -> Labels:
+        """Rows ``rows`` of every array."""
+        return Labels(self.pose[rows], self.location[rows], self.action[rows], self.scene[rows])
+
+
+@dataclass(frozen=True)
+class Estimates:
+    """Predictions for ``N`` samples: pose ``(N, 17, 3)`` m, location ``(N, 2)`` m, logits."""
+
+    pose: np.ndarray
+    location: np.ndarray
+    action_logits: np.ndarray
+
+    @classmethod
+    def join(cls, outputs: Sequence[Any]) -> Estimates:
+        """Model outputs (``pose``, ``location``, ``action_logits``) concatenated in order."""
+        if not outputs:
+            raise ValueError("no outputs to join")
+        return cls(
+            *(
+                np.concatenate([_array(getattr(o, k)) for o in outputs])
+                for k in cls.__dataclass_fields__
+            )
+        )
+
+    def take(self, rows: np.ndarray) -> Estimates:
+        """Rows ``rows`` of every array."""
+        return Estimates(self.pose[rows], self.location[rows], self.action_logits[rows])
+
+
+def profile_of(group: str) -> str:
+    """The sensor profile of a global group: ``"E01/A-wifi"`` -> ``"A-wifi"``."""
+    return group.split("/", 1)[1] if "/" in group else group
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """The global held-out set's labels, joined over its groups, and each profile's rows."""
+
+    labels: Labels
+    profiles: dict[str, np.ndarray]
+
+    @classmethod
+    def from_groups(cls, groups: Sequence[tuple[str, Any]]) -> HeldOut:
+        """``groups`` as :func:`umeda_flwr.data.federation.load_global` returns them."""
+        labels = Labels.join([data for _, data in groups])
+        rows: dict[str, list[np.ndarray]] = {}
+        start = 0
+        for name, data in groups:
+            size = len(_array(data.pose))
+            rows.setdefault(profile_of(name), []).append(np.arange(start, start + size))
+            start += size
+        return cls(labels, {p: np.concatenate(r) for p, r in rows.items()})
+
+
+def task_scores(estimates: Estimates, labels: Labels) -> dict[str, float]:
+    """MPJPE and PA-MPJPE (mm), top-1 (%) and localization RMSE (cm) of ``estimates``."""
+    return {
+        "mpjpe_mm": metrics.mpjpe_mm(estimates.pose, labels.pose),
+        "pa_mpjpe_mm": metrics.pa_mpjpe_mm(estimates.pose, labels.pose),
+        "top1": metrics.top1_percent(estimates.action_logits, labels.action),
+        "loc_rmse_cm": metrics.loc_rmse_cm(estimates.location, labels.location),
+    }
+
+
+def score(held: HeldOut, estimates: Estimates) -> Report:
+    """The model's :func:`task_scores` and sample count overall and per profile."""
+    if len(estimates.pose) != len(held.labels):
+        raise ValueError(
+            f"{len(estimates.pose)} predictions for a held-out set of {len(held.labels)}"
+        )
+
+    def one(rows: np.ndarray | None) -> dict[str, float]:
+        if rows is None:
+            return {**task_scores(estimates, held.labels), "n": len(held.labels)}
+        return {**task_scores(estimates.take(rows), held.labels.take(rows)), "n": len(rows)}
+
+    return {"overall": one(None), "profiles": {p: one(r) for p, r in held.profiles.items()}}
+
+
+def mean_prediction(train: Labels, scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mean predictor's pose ``(N, 17, 3)`` and location ``(N, 2)`` for ``N`` samples."""
+    n = len(scene)
+    return (
+        np.broadcast_to(train.pose.mean(axis=0), (n, *train.pose.shape[1:])),
+        np.broadcast_to(train.location.mean(axis=0), (n, 2)),
+    )
+
+
+def scene_mean_prediction(train: Labels, scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The per-scene mean predictor for samples of scenes ``scene`` (``(N,)`` indices).
+
+    A sample gets the mean pose and location of the training samples of its scene; a scene
+    with no training sample gets the mean of all of them.
+    """
+    pose, location = (np.array(a) for a in mean_prediction(train, scene))
+    for s in np.unique(scene):
+        mine = train.scene == s
+        if mine.any():
+            pose[scene == s] = train.pose[mine].mean(axis=0)
+            location[scene == s] = train.location[mine].mean(axis=0)
+    return pose, location
+
+
+def reference_scores(train: Labels, held: HeldOut) -> Report:
+    """MPJPE and loc RMSE of both references, overall and per profile (:data:`REFERENCES`)."""
+    if len(train) == 0:
+        raise ValueError("the references need at least one training label")
+    test = held.labels
+    predictions = {
+        "mean_predictor": mean_prediction(train, test.scene),
+        "scene_mean_predictor": scene_mean_prediction(train, test.scene),
+    }
+
+    def one(rows: np.ndarray) -> dict[str, float]:
+        out = {}
+        for name, (pose, location) in predictions.items():
+            out[f"{name}_mpjpe_mm"] = metrics.mpjpe_mm(pose[rows], test.pose[rows])
+            out[f"{name}_loc_rmse_cm"] = metrics.loc_rmse_cm(location[rows], test.location[rows])
+        return out
+
+    return {
+        "overall": one(np.arange(len(test))),
+        "profiles": {p: one(rows) for p, rows in held.profiles.items()},
+    }
+
+
+def merge(*reports: Mapping[str, Any]) -> Report:
+    """Reports joined entry by entry (later reports win on equal keys)."""
+    overall: dict[str, Any] = {}
+    profiles: dict[str, dict[str, Any]] = {}
+    for report in reports:
+        overall.update(report.get("overall", {}))
+        for name, entry in report.get("profiles", {}).items():
+            profiles.setdefault(name, {}).update(entry)
+    return {"overall": overall, "profiles": profiles}
+
+
+__all__ = [
+    "REFERENCES",
+    "REFERENCE_SCORES",
+    "SCORES",
+    "Estimates",
+    "HeldOut",
+    "Labels",
+    "Report",
+    "mean_prediction",
+    "merge",
+    "profile_of",
+    "reference_scores",
+    "scene_mean_prediction",
+    "score",
+    "task_scores",
+]
