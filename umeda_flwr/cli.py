@@ -2,7 +2,8 @@
 
 ``umeda privacy plan`` shows the SP-DP noise that a privacy target calls for (paper
 Eq. dp_calib, DESIGN.md 3.7) before a run is started; ``umeda spectrum RUN_DIR`` shows the
-singular-value spectra the SGLT gate sees in a trained model.
+singular-value spectra the SGLT gate sees in a trained model; ``umeda evaluate RUN_DIR``
+scores a trained model per sensor profile on newly generated held-out data.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import typer
 from umeda_flwr.commands.bench import bench_app
 from umeda_flwr.commands.data import data_app
 from umeda_flwr.commands.deploy import deploy_app
+from umeda_flwr.commands.evaluate import evaluate
 from umeda_flwr.commands.experiment import experiment_app
 from umeda_flwr.privacy import accounting
 
@@ -37,6 +39,7 @@ app.add_typer(experiment_app, name="experiment")
 app.add_typer(data_app, name="data")
 app.add_typer(deploy_app, name="deploy")
 app.add_typer(bench_app, name="bench")
+app.command("evaluate")(evaluate)
 
 
 @privacy_app.command("plan")
