@@ -14,6 +14,7 @@ from umeda_flwr.data.sensors import (
     SPEED_OF_LIGHT,
     SUBCARRIER_INDEX,
     SUBCARRIER_SPACING_HZ,
+    _static_channel,
     body_capsules,
     channel_response,
     render_depth,
@@ -329,14 +330,21 @@ def test_body_path_delay_moves_with_the_person():
     assert geometric[-1] - geometric[0] > 6e-9
 
 
-def test_full_channel_is_static_part_plus_body_paths_away_from_the_line_of_sight():
+def test_full_channel_is_static_part_plus_body_paths():
     scene = SCENES["E01"]
     packets = np.arange(10) / 100
+    los, reflected = _static_channel(scene)
+    unshadowed = los + reflected.sum(axis=0)
+    # A person far outside the room is in no static path's Fresnel zone.
+    j = _pose(MARCH, [[40.0, 40.0]], phase=0.0, times=packets)
+    static = channel_response(j, scene, noise=False) - channel_response(
+        j, scene, noise=False, static=False
+    )
+    np.testing.assert_allclose(
+        static[0], np.repeat(unshadowed[..., None], 10, -1), atol=1e-5 * np.abs(unshadowed).max()
+    )
     j = _pose(MARCH, [[3.0, 1.8], [4.0, 2.0]], phase=0.0, times=packets)
-    full = channel_response(j, scene, noise=False)
     body = channel_response(j, scene, noise=False, static=False)
-    static = full - body  # no part is near the line of sight here, so no shadowing
-    np.testing.assert_allclose(static[0], static[1], atol=1e-4 * np.abs(static).max())
     # Motion across packets changes the body paths; standing still hardly does.
     still = channel_response(
         _pose(STAND, [[3.0, 1.8]], phase=0.0, times=packets), scene, noise=False, static=False
@@ -346,6 +354,26 @@ def test_full_channel_is_static_part_plus_body_paths_away_from_the_line_of_sight
         return np.abs(np.diff(h, axis=-1)).mean() / np.abs(h).mean()
 
     assert drift(body) > 0.03 and drift(body) > 10 * drift(still)
+
+
+def test_standing_on_a_reflected_path_fades_it():
+    scene = SCENES["E01"]
+    packets = np.arange(10) / 100
+    los, reflected = _static_channel(scene)
+    unshadowed = los + reflected.sum(axis=0)
+    strongest = scene.reflector_array[np.argmax(np.abs(scene.reflector_array[:, 3]))]
+    tx = np.asarray(scene.wifi_tx)
+    on_leg = tx[:2] + 0.5 * (strongest[:2] - tx[:2])  # half-way from Tx to the reflector
+    change = []
+    for where in (on_leg, [3.0, 1.8]):
+        j = _pose(STAND, [where], phase=0.0, times=packets)
+        static = channel_response(j, scene, noise=False) - channel_response(
+            j, scene, noise=False, static=False
+        )
+        change.append(np.abs(static[0, ..., 0] - unshadowed).mean() / np.abs(unshadowed).mean())
+    # Blocking the strongest reflection changes the static channel by tens of percent; a
+    # spot on no strong path changes it by a few.
+    assert change[0] > 0.3 and change[0] > 4 * change[1]
 
 
 def test_standing_in_the_line_of_sight_shadows_it():

@@ -12,9 +12,12 @@ Wi-Fi CSI
     this is the image method with reflection coefficient ``g``); one bistatic
     scattering path per body part with the radar-equation amplitude
     ``sqrt(sigma) lambda / ((4 pi)^{3/2} d_tx d_rx)``. A body part inside the first
-    Fresnel zone of the line of sight shadows it. Receiver effects: per-packet AGC gain
-    error, sampling-time offset and carrier phase (which change the complex CSI, not
-    ``|H|``), and thermal noise.
+    Fresnel zone of a static path shadows it: the line of sight, and each reflected path
+    on either of its legs (Tx to reflector, reflector to the receive array), so where the
+    person stands decides which of the room's paths fade (the cue of device-free
+    localization by link shadowing, e.g. Wilson & Patwari's radio tomography). Receiver
+    effects: per-packet AGC gain error, sampling-time offset and carrier phase (which
+    change the complex CSI, not ``|H|``), and thermal noise.
 LiDAR
     Time-of-flight beams on a uniform angular grid: a part that subtends the solid angle
     ``Omega`` gets about ``Omega / omega_beam`` returns (so returns fall as 1 / range^2
@@ -395,7 +398,7 @@ def _multipath_sum(amp: np.ndarray, delay: np.ndarray) -> np.ndarray:
 
 @functools.cache
 def _static_channel(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    """Line-of-sight and static-reflector channels of ``scene``, each ``(3, 114)``."""
+    """Line-of-sight channel ``(3, 114)`` and each static reflector's ``(F, 3, 114)``."""
     tx = np.asarray(scene.wifi_tx)
     rx = np.asarray(scene.wifi_rx)
     d_los = _norm(rx - tx)
@@ -405,7 +408,8 @@ def _static_channel(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     refl = scene.reflector_array
     path = _norm(refl[:, :3] - tx)[None, :] + _norm(rx[:, None, :] - refl[None, :, :3])
     amp = refl[:, 3] * WAVELENGTH / (4 * np.pi * path)
-    static = _multipath_sum(amp, path / SPEED_OF_LIGHT)
+    # One channel per reflector: (R, F, 1) paths -> (F, R, 114).
+    static = np.moveaxis(_multipath_sum(amp[..., None], (path / SPEED_OF_LIGHT)[..., None]), 1, 0)
     los.setflags(write=False)
     static.setflags(write=False)
     return los, static
@@ -487,7 +491,13 @@ def channel_response(
     if static:
         los, reflected = _static_channel(scene)
         shadow = _los_shadowing(centre, r, tx, rx).astype(np.float32)
-        h = h + shadow[..., None] * los + reflected
+        h = h + shadow[..., None] * los
+        refl = scene.reflector_array[:, :3]
+        rx_centre = rx.mean(axis=0, keepdims=True)
+        legs = _los_shadowing(centre, r, tx, refl) * np.stack(
+            [_los_shadowing(centre, r, point, rx_centre)[..., 0] for point in refl], axis=-1
+        )  # (N, P, F)
+        h = h + np.einsum("npf,frk->nprk", legs.astype(np.complex64), reflected)
     if noise:
         h = _receiver_impairments(h, rng)
     return np.ascontiguousarray(np.moveaxis(h, 1, -1), dtype=np.complex64)

@@ -1,0 +1,103 @@
+"""A fixed probe of how much location the simulator's Wi-Fi CSI carries.
+
+``python -m umeda_flwr.bench.wifi_probe [--per-room N]`` simulates Wi-Fi-only samples in
+every scene (N per scene, 16 training subjects; 250 per scene of 16 unseen subjects for the
+test), fits a small MLP (2 x 256, GELU, dropout 0.2, AdamW, 3000 steps of 64) from the log
+of the mean-normalized CSI amplitude to the location, and prints its RMSE per scene and
+overall next to the per-scene mean predictor. The probe is independent of the project's
+model, so it tells whether the data or the model limits Wi-Fi localization
+(docs/architecture.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from umeda_flwr.data.sensors import SCENE_NAMES
+from umeda_flwr.data.synthetic import ACTIONS, SensorSpec, simulate
+from umeda_flwr.data.types import SensingData
+
+WIFI = SensorSpec(modalities=("wifi-csi",))
+
+
+def wifi_samples(per_room: int, *, seed: int, first_subject: int) -> SensingData:
+    """``per_room`` Wi-Fi-only samples in every scene, 4 subjects per scene."""
+    parts = []
+    for r, scene in enumerate(SCENE_NAMES):
+        rng = np.random.default_rng([seed, r])
+        subjects = first_subject + 10 * r + rng.integers(0, 4, per_room)
+        actions = rng.integers(0, len(ACTIONS), per_room)
+        parts.append(simulate(actions, subjects, scene=scene, sensors=WIFI, rng=rng))
+    return SensingData.concat(parts)
+
+
+def csi_features(csi: np.ndarray) -> torch.Tensor:
+    """Log amplitude over its per-sample mean (the receiver's gain removed), flattened."""
+    x = torch.from_numpy(csi).double()
+    return torch.log(x / x.mean(dim=(1, 2, 3), keepdim=True)).float().reshape(len(x), -1)
+
+
+def probe(per_room: int, *, steps: int = 3000, seed: int = 0) -> dict[str, dict[str, float]]:
+    """Probe and per-scene-mean RMSE (cm) per scene and overall."""
+    train = wifi_samples(per_room, seed=1, first_subject=0)
+    test = wifi_samples(250, seed=2, first_subject=1000)
+    x, x_test = csi_features(train.inputs["wifi-csi"]), csi_features(test.inputs["wifi-csi"])
+    y, y_test = torch.from_numpy(train.location), torch.from_numpy(test.location)
+    mean = y.mean(0)
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(
+        torch.nn.Linear(x.shape[1], 256),
+        torch.nn.GELU(),
+        torch.nn.Dropout(0.2),
+        torch.nn.Linear(256, 256),
+        torch.nn.GELU(),
+        torch.nn.Linear(256, 2),
+    )
+    optimizer = torch.optim.AdamW(net.parameters(), 1e-3, weight_decay=1e-2)
+    generator = torch.Generator().manual_seed(seed)
+    net.train()
+    for _ in range(steps):
+        rows = torch.randint(0, len(x), (64,), generator=generator)
+        loss = ((net(x[rows]) + mean - y[rows]) ** 2).sum(-1).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    net.eval()
+    with torch.no_grad():
+        error = ((net(x_test) + mean - y_test) ** 2).sum(-1).numpy()
+    scene_mean = {s: train.location[train.scene == s].mean(0) for s in np.unique(train.scene)}
+    baseline = ((test.location - np.stack([scene_mean[s] for s in test.scene])) ** 2).sum(-1)
+    out = {}
+    for s, name in enumerate(SCENE_NAMES):
+        rows = test.scene == s
+        out[name] = {
+            "probe_cm": float(np.sqrt(error[rows].mean()) * 100),
+            "scene_mean_cm": float(np.sqrt(baseline[rows].mean()) * 100),
+        }
+    out["overall"] = {
+        "probe_cm": float(np.sqrt(error.mean()) * 100),
+        "scene_mean_cm": float(np.sqrt(baseline.mean()) * 100),
+    }
+    return out
+
+
+def main() -> None:
+    """Run the probe and print one row per scene and overall."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--per-room", type=int, default=600)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    for name, row in probe(args.per_room).items():
+        ratio = row["probe_cm"] / row["scene_mean_cm"]
+        print(
+            f"{name:8s} probe {row['probe_cm']:6.1f} cm   per-scene mean "
+            f"{row['scene_mean_cm']:6.1f} cm   ratio {ratio:.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
