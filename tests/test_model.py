@@ -5,15 +5,20 @@ import pytest
 import torch
 
 from umeda_flwr.config import ModelConfig
+from umeda_flwr.data.sensors import SCENES
+from umeda_flwr.data.synthetic import wifi_frame
 from umeda_flwr.data.types import MODALITIES
 from umeda_flwr.nn.model import (
     LOCATION_UNIT_M,
+    OFFSET_UNIT_M,
     SensorBatch,
     build_model,
     feature_seed,
+    frame_to_scene,
     kernel_keys,
     trained_keys,
 )
+from umeda_flwr.nn.tokenizers import ROI_RADIUS_M, PointTokenizer, cloud_centre
 
 CFG = ModelConfig(d_model=32, heads=4, layers=2, features=16)
 
@@ -49,18 +54,125 @@ def test_forward_shapes_and_finite_gradients(attention):
     assert grads and all(torch.isfinite(g).all() for g in grads)
 
 
-def test_pose_is_placed_at_the_predicted_location():
+def _shift_head(model, head, delta):
+    with torch.no_grad():
+        getattr(model, head)[-1].bias += delta
+
+
+@pytest.mark.parametrize(
+    ("modalities", "head", "unit"),
+    [(("wifi-csi",), "location_head", LOCATION_UNIT_M), (("lidar",), "offset_head", OFFSET_UNIT_M)],
+)
+def test_pose_is_placed_at_the_predicted_location(modalities, head, unit):
     model = build_model(CFG, num_actions=5).eval()
-    batch = _batch()
+    batch = _batch(modalities=modalities)
     with torch.no_grad():
         before = model(batch)
-        model.location_head[-1].bias += torch.tensor([1.0, -2.0]) / LOCATION_UNIT_M
+        _shift_head(model, head, torch.tensor([1.0, -2.0]) / unit)
         after = model(batch)
     shift = after.pose - before.pose
     assert torch.allclose(after.location - before.location, torch.tensor([1.0, -2.0]), atol=1e-5)
     assert torch.allclose(shift[..., 0], torch.ones(3, 17), atol=1e-5)
     assert torch.allclose(shift[..., 1], -2 * torch.ones(3, 17), atol=1e-5)
     assert torch.allclose(shift[..., 2], torch.zeros(3, 17), atol=1e-5)
+
+
+def test_a_point_cloud_locates_at_its_median_plus_the_offset():
+    model = build_model(CFG, num_actions=5).eval()
+    batch = _batch(modalities=("wifi-csi", "lidar"))
+    with torch.no_grad():
+        offset = OFFSET_UNIT_M * model.offset_head(_features(model, batch))
+        out = model(batch)
+        # The Wi-Fi head's weights do not matter where a cloud anchors the sample.
+        _shift_head(model, "location_head", torch.tensor([5.0, 5.0]))
+        same = model(batch)
+    median = batch.inputs["lidar"][..., :2].median(dim=1).values
+    assert torch.allclose(out.location, median + offset, atol=1e-5)
+    assert torch.equal(out.location, same.location)
+
+
+def _features(model, batch):
+    """The heads' input, re-derived through a forward hook."""
+    seen = {}
+    handle = model.pose_head.register_forward_hook(lambda m, args, out: seen.update(x=args[0]))
+    model(batch)
+    handle.remove()
+    return seen["x"]
+
+
+def test_cloud_centre_is_the_median_of_the_real_points():
+    points = torch.tensor([[[0.0, 0.0, 1], [1, 2, 1], [2, 4, 1], [90, 90, 1], [50, 50, 1]]])
+    mask = torch.tensor([[True, True, True, False, True]])
+    centre, valid = cloud_centre(points, mask)
+    # Real x: 0, 1, 2, 50 and y: 0, 2, 4, 50; torch's median takes the lower middle.
+    assert torch.equal(centre, torch.tensor([[1.0, 2.0]])) and bool(valid[0])
+    centre, valid = cloud_centre(points, torch.zeros(1, 5, dtype=torch.bool))
+    assert torch.equal(centre, torch.zeros(1, 2)) and not bool(valid[0])
+
+
+def test_point_tokens_ignore_point_order_and_points_outside_the_roi():
+    tokenizer = PointTokenizer(16, modality="lidar", group=4).eval()
+    g = torch.Generator().manual_seed(1)
+    points = torch.rand(2, 12, 3, generator=g)
+    mask = torch.ones(2, 12, dtype=torch.bool)
+    centre = torch.zeros(2, 2)
+    with torch.no_grad():
+        a, ma = tokenizer(points, mask, centre)
+        perm = torch.randperm(12, generator=g)
+        b, mb = tokenizer(points[:, perm], mask[:, perm], centre)
+        far = torch.cat([points, torch.tensor([[[ROI_RADIUS_M + 0.5, 0.0, 0.5]]] * 2)], dim=1)
+        c, mc = tokenizer(far, torch.ones(2, 13, dtype=torch.bool), centre)
+    assert torch.allclose(a, b, atol=1e-6) and torch.equal(ma, mb)
+    # The far point drops out; the 12 others fill the same three groups of four.
+    assert torch.allclose(c[:, :3], a, atol=1e-6) and not mc[:, 3].any()
+
+
+def test_point_groups_are_height_slices():
+    tokenizer = PointTokenizer(8, modality="lidar", group=2).eval()
+    z = torch.tensor([0.9, 0.1, 0.5, 0.2, 1.0, 0.6])
+    points = torch.stack([torch.zeros(6), torch.zeros(6), z], dim=-1).unsqueeze(0)
+    pooled = {}
+    handle = tokenizer.pool_proj.register_forward_hook(
+        lambda m, args, out: pooled.update(x=args[0])
+    )
+    with torch.no_grad():
+        tokenizer(points, torch.ones(1, 6, dtype=torch.bool), torch.zeros(1, 2))
+    handle.remove()
+    features = tokenizer.mlp(points / tokenizer.scale)[0]
+    order = z.argsort()
+    expected = torch.stack([features[order[i : i + 2]].amax(0) for i in (0, 2, 4)])
+    assert torch.allclose(pooled["x"][0], expected, atol=1e-6)
+
+
+def test_wifi_frame_maps_to_the_scene():
+    frame = torch.tensor([[2.0, 2.0, 3.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    local = torch.tensor([[1.0, 0.5], [1.0, 0.5]])
+    out = frame_to_scene(local, frame)
+    # Origin (2, 2), first axis +x (normalized), second +y; a zero frame is the identity.
+    assert torch.allclose(out, torch.tensor([[3.0, 2.5], [1.0, 0.5]]))
+    turned = frame_to_scene(local[:1], torch.tensor([[1.0, 2.0, 0.0, 1.0]]))
+    assert torch.allclose(turned, torch.tensor([[0.5, 3.0]]))
+
+
+def test_wifi_location_follows_the_frame():
+    model = build_model(CFG, num_actions=5).eval()
+    batch = _batch(modalities=("wifi-csi",))
+    with torch.no_grad():
+        free = model(batch).location
+        batch.wifi_frame = torch.tensor([[3.0, 4.0, 1.0, 0.0]] * 3)
+        placed = model(batch).location
+    assert torch.allclose(placed, free + torch.tensor([3.0, 4.0]), atol=1e-5)
+
+
+def test_simulated_wifi_frame_is_the_walkable_areas_centre_facing_the_transmitter():
+    room = SCENES["E01"]
+    frame = wifi_frame(room, 3)
+    assert frame.shape == (3, 4) and np.allclose(frame[0], frame[2])
+    centre = 0.5 * (np.asarray(room.walk_min) + np.asarray(room.walk_max))
+    np.testing.assert_allclose(frame[0, :2], centre, rtol=1e-6)
+    rx = np.asarray(room.wifi_rx)[:, :2].mean(0)
+    towards = np.asarray(room.wifi_tx[:2]) - rx
+    np.testing.assert_allclose(frame[0, 2:], towards / np.linalg.norm(towards), rtol=1e-5)
 
 
 def test_masked_points_and_missing_streams_change_nothing():
@@ -97,6 +209,12 @@ def test_key_groups():
     assert "modality_embedding.lidar" not in wifi and "modality_embedding.wifi-csi" in wifi
     assert set(kernel_keys(keys)) <= wifi
     assert set(trained_keys(keys, MODALITIES)) == set(keys)
+    # Location heads: only the ones a client's samples run.
+    lidar = set(trained_keys(keys, ["lidar", "mmwave"]))
+    assert not any(k.startswith("location_head.") for k in lidar)
+    assert any(k.startswith("offset_head.") for k in lidar)
+    assert not any(k.startswith("offset_head.") for k in wifi)
+    assert any(k.startswith("location_head.") for k in wifi)
 
 
 def test_random_features_are_not_parameters_and_follow_the_seed():

@@ -590,6 +590,19 @@ def _render(
     return render_depth(pose, room, sensors.depth_shape), None
 
 
+def wifi_frame(room: Scene, n: int) -> np.ndarray:
+    """``n`` rows of the Wi-Fi link's monitoring frame in ``room`` (see ``SensingData``).
+
+    The link watches the room's walkable area: the origin is its centre, the axis points
+    from the receive array to the transmitter.
+    """
+    tx = np.asarray(room.wifi_tx[:2])
+    rx = np.asarray(room.wifi_rx)[:, :2].mean(axis=0)
+    axis = (tx - rx) / np.linalg.norm(tx - rx)
+    origin = 0.5 * (np.asarray(room.walk_min) + np.asarray(room.walk_max))
+    return np.tile(np.array([*origin, *axis], np.float32), (n, 1))
+
+
 def _face_the_rig(positions: np.ndarray, room: Scene, rng: np.random.Generator) -> np.ndarray:
     """Headings toward the LiDAR/radar rig with a von Mises spread of about HEADING_SPREAD_RAD."""
     rig = np.asarray(room.lidar_pos[:2])
@@ -668,10 +681,12 @@ def simulate(
         inputs[name][~present[name]] = 0.0
         if name in POINT_CHANNELS:
             masks[name][~present[name]] = False
+    frame = wifi_frame(room, n) if "wifi-csi" in names else None
     return SensingData(
         inputs=inputs,
         masks=masks,
         present=present,
+        wifi_frame=frame,
         pose=pose.astype(np.float32),
         action=actions,
         location=pose[:, 0, :2].astype(np.float32),

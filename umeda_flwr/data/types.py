@@ -49,6 +49,13 @@ class SensingData:
         int64 ``(N,)`` scene index (0 for E01 ...).
     subject
         int64 ``(N,)`` subject id.
+    wifi_frame
+        float32 ``(N, 4)`` or None: the ground-plane frame of the area a sample's Wi-Fi
+        link monitors, ``(origin x, origin y, axis x, axis y)`` in metres in the scene
+        frame: the origin is the centre of that area, the axis the unit vector from the
+        receive array to the transmitter. A box knows where it is installed and what area
+        it watches, as a LiDAR knows its extrinsics; without it (None, or zeros for a row)
+        the model locates a Wi-Fi-only sample in scene coordinates.
 
     """
 
@@ -61,9 +68,12 @@ class SensingData:
     scene: np.ndarray
     subject: np.ndarray
     meta: dict[str, object] = field(default_factory=dict)
+    wifi_frame: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.action)
+        if self.wifi_frame is not None and self.wifi_frame.shape != (n, 4):
+            raise ValueError(f"wifi_frame must be ({n}, 4), got {self.wifi_frame.shape}")
         for name, arr in {**self.inputs, **self.masks, **self.present}.items():
             if arr.shape[0] != n:
                 raise ValueError(f"{name!r} has {arr.shape[0]} samples, labels have {n}")
@@ -105,6 +115,7 @@ class SensingData:
             scene=self.scene[idx],
             subject=self.subject[idx],
             meta=dict(self.meta),
+            wifi_frame=None if self.wifi_frame is None else self.wifi_frame[idx],
         )
 
     @staticmethod
@@ -157,4 +168,14 @@ class SensingData:
             scene=np.concatenate([p.scene for p in parts]),
             subject=np.concatenate([p.subject for p in parts]),
             meta=dict(parts[0].meta),
+            wifi_frame=_concat_frames(parts),
         )
+
+
+def _concat_frames(parts: Sequence[SensingData]) -> np.ndarray | None:
+    """The parts' ``wifi_frame`` rows stacked, zeros (no frame) for a part without one."""
+    if all(p.wifi_frame is None for p in parts):
+        return None
+    return np.concatenate(
+        [np.zeros((len(p), 4), np.float32) if p.wifi_frame is None else p.wifi_frame for p in parts]
+    ).astype(np.float32)

@@ -7,6 +7,13 @@ token and the masked mean of the encoded tokens and predict location, a root-rel
 pose (placed at the predicted location, so absolute MPJPE includes localization) and
 the action.
 
+Where a sample has a point cloud, the person is found the way a simple estimator finds
+them: the median of the points is the centre, every point stream is tokenized relative
+to it, and the location is that centre plus a learned offset (``offset_head``). A sample
+with no point cloud (Wi-Fi only, depth) regresses its location in room coordinates
+(``location_head``). Two heads, not one: averaged over clients, one head serving both
+would be pulled between a few-cm correction and a metres-wide regression.
+
 Federated blocks (DESIGN.md 3.1): each SGLT layer's value projection
 ``layers.<i>.attn.value.weight`` is the kernel block ``theta_M``; every other key
 goes through FedAvg. Tokenizer keys are trained only by clients with that sensor.
@@ -22,14 +29,23 @@ import torch
 from torch import Tensor, nn
 
 from umeda_flwr.config import ModelConfig
-from umeda_flwr.data.types import MODALITIES, NUM_JOINTS
+from umeda_flwr.data.types import MODALITIES, NUM_JOINTS, POINT_MODALITIES
 from umeda_flwr.nn.attention import MultiHeadAttention
-from umeda_flwr.nn.tokenizers import build_tokenizer
+from umeda_flwr.nn.tokenizers import build_tokenizer, cloud_centre
 
 KERNEL_SUFFIX = ".attn.value.weight"
 # The location head predicts in units of this many metres: rooms are metres wide, and an
 # O(1) output scale lets AdamW reach the far side of a room in a few hundred steps.
 LOCATION_UNIT_M = 4.0
+# The offset head corrects a point cloud's centre by a few cm to a few dm.
+OFFSET_UNIT_M = 0.25
+# Point streams whose centre anchors the location, best first (LiDAR is the denser and the
+# cleaner; radar points carry ghosts).
+ANCHOR_ORDER: tuple[str, ...] = ("lidar", "mmwave")
+# Heads: absolute location for samples without a point cloud (Wi-Fi, depth), an offset from
+# the cloud's centre for the others, and the two that every sample uses.
+ABSOLUTE_LOCATION_HEAD = "location_head"
+OFFSET_HEAD = "offset_head"
 
 
 @dataclass
@@ -39,6 +55,7 @@ class SensorBatch:
     inputs: dict[str, Tensor]
     masks: dict[str, Tensor]
     present: dict[str, Tensor]
+    wifi_frame: Tensor | None = None
 
     def __len__(self) -> int:
         return len(next(iter(self.present.values())))
@@ -101,18 +118,20 @@ class UmedaModel(nn.Module):
         self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(d)
         self.location_head = _head(2 * d, 2)
+        self.offset_head = _head(2 * d, 2)
         self.pose_head = _head(2 * d, NUM_JOINTS * 3)
         self.action_head = _head(2 * d, num_actions)
 
     def forward(self, batch: SensorBatch) -> ModelOutput:
         """Predict pose, location and action for every sample of ``batch``."""
+        centre, anchored = self.anchor(batch)
         tokens, masks = [], []
         for name in MODALITIES:
             if name not in batch.inputs:
                 continue
             tokenizer = self.tokenizers[name]
-            if name in batch.masks:
-                tok, mask = tokenizer(batch.inputs[name], batch.masks[name])
+            if name in POINT_MODALITIES:
+                tok, mask = tokenizer(batch.inputs[name], batch.masks[name], centre)
             else:
                 tok, mask = tokenizer(batch.inputs[name])
             tokens.append(tok + self.modality_embedding[name])
@@ -129,7 +148,7 @@ class UmedaModel(nn.Module):
         weights = mask.unsqueeze(-1).to(x.dtype)
         pooled = (x * weights).sum(1) / weights.sum(1)
         features = torch.cat([x[:, 0], pooled], dim=-1)
-        location = LOCATION_UNIT_M * self.location_head(features)
+        location = self._locate(features, centre, anchored, batch.wifi_frame)
         relative = self.pose_head(features).reshape(b, NUM_JOINTS, 3)
         offset = torch.cat([location, torch.zeros_like(location[:, :1])], dim=-1)
         return ModelOutput(
@@ -138,11 +157,68 @@ class UmedaModel(nn.Module):
             action_logits=self.action_head(features),
         )
 
+    def anchor(self, batch: SensorBatch) -> tuple[Tensor, Tensor]:
+        """Each sample's point-cloud centre ``(B, 2)`` (first of :data:`ANCHOR_ORDER` it has).
+
+        The second tensor says which samples have one; the others get centre 0.
+        """
+        b = len(batch)
+        device = next(iter(batch.present.values())).device
+        centre = torch.zeros(b, 2, device=device)
+        anchored = torch.zeros(b, dtype=torch.bool, device=device)
+        for name in ANCHOR_ORDER:
+            if name not in batch.inputs:
+                continue
+            mask = batch.masks[name] & batch.present[name].unsqueeze(1)
+            c, valid = cloud_centre(batch.inputs[name], mask)
+            take = valid & ~anchored
+            centre = torch.where(take.unsqueeze(-1), c, centre)
+            anchored = anchored | valid
+        return centre, anchored
+
+    def _locate(
+        self, features: Tensor, centre: Tensor, anchored: Tensor, frame: Tensor | None
+    ) -> Tensor:
+        """Centre plus offset where a cloud anchors the sample, the absolute head elsewhere.
+
+        The absolute head predicts in the frame of the area the sample's Wi-Fi link watches
+        where it has one (``SensorBatch.wifi_frame``), so the same weights serve every
+        room; without one it predicts scene coordinates. Each head
+        runs only on its own rows, so a client none of whose samples needs a head leaves it
+        untouched (see :func:`trained_keys`).
+        """
+        location = features.new_zeros(len(features), 2)
+        rows = anchored.nonzero().squeeze(-1)
+        if len(rows):
+            offset = OFFSET_UNIT_M * self.offset_head(features[rows])
+            location = location.index_put((rows,), centre[rows] + offset)
+        rows = (~anchored).nonzero().squeeze(-1)
+        if len(rows):
+            local = LOCATION_UNIT_M * self.location_head(features[rows])
+            if frame is not None:
+                local = frame_to_scene(local, frame[rows])
+            location = location.index_put((rows,), local)
+        return location
+
     def redraw_features(self, seed: int) -> None:
         """Draw every layer's FAVOR+ projection from ``seed`` (the server's, per run or round)."""
         generator = torch.Generator().manual_seed(seed)
         for layer in self.layers:
             layer.attn.redraw_features(generator)
+
+
+def frame_to_scene(local: Tensor, frame: Tensor) -> Tensor:
+    """Ground-plane points ``(B, 2)`` given in a Wi-Fi frame mapped to the scene frame.
+
+    ``frame`` ``(B, 4)`` is (origin x, origin y, axis x, axis y): ``local`` is measured from
+    the origin along the (normalized) axis and the axis turned by +90 degrees. An all-zero
+    frame is the identity.
+    """
+    origin, axis = frame[:, :2], frame[:, 2:]
+    length = axis.norm(dim=-1, keepdim=True)
+    u = torch.where(length > 0, axis / length.clamp_min(1e-9), local.new_tensor([1.0, 0.0]))
+    v = torch.stack([-u[:, 1], u[:, 0]], dim=-1)
+    return origin + local[:, :1] * u + local[:, 1:] * v
 
 
 def feature_seed(seed: int, redraw: str, server_round: int) -> int:
@@ -173,8 +249,20 @@ def kernel_keys(state_keys: Iterable[str]) -> list[str]:
 
 
 def trained_keys(state_keys: Iterable[str], modalities: Iterable[str]) -> list[str]:
-    """Keys that a client with sensors ``modalities`` trains: all but other sensors' own."""
-    others = [m for m in MODALITIES if m not in set(modalities)]
-    own_prefixes = tuple(f"tokenizers.{m}." for m in others)
+    """Keys that a client with sensors ``modalities`` trains.
+
+    All but other sensors' own (tokenizer, modality embedding) and the location head its
+    samples never use: a client with no point sensor never runs the offset head, and one
+    with only point sensors never the absolute head (each of its samples keeps at least one
+    stream, so each has a cloud).
+    """
+    modalities = set(modalities)
+    others = [m for m in MODALITIES if m not in modalities]
+    skipped = [f"tokenizers.{m}." for m in others]
+    if not modalities & set(POINT_MODALITIES):
+        skipped.append(f"{OFFSET_HEAD}.")
+    if modalities <= set(POINT_MODALITIES):
+        skipped.append(f"{ABSOLUTE_LOCATION_HEAD}.")
     own_keys = {f"modality_embedding.{m}" for m in others}
-    return [k for k in state_keys if not (k.startswith(own_prefixes) or k in own_keys)]
+    prefixes = tuple(skipped)
+    return [k for k in state_keys if not (k.startswith(prefixes) or k in own_keys)]

@@ -13,11 +13,28 @@ from torch import Tensor, nn
 
 from umeda_flwr.data.types import POINT_CHANNELS
 
-# Scales that bring raw sensor units to O(1) before the first linear layer.
+# Scales that bring point features to O(1) before the first linear layer, in the cloud's
+# own frame (x, y relative to its centre; z above the floor): a body is about 0.5 m wide
+# and 1.7 m tall, radar Doppler is a few m/s, radar intensity about 20 dB.
 _POINT_SCALE = {
-    "lidar": (4.0, 4.0, 2.0),
-    "mmwave": (4.0, 4.0, 2.0, 2.0, 1.0),
+    "lidar": (0.5, 0.5, 1.0),
+    "mmwave": (0.5, 0.5, 1.0, 2.0, 20.0),
 }
+# Points farther than this from the cloud's centre on the ground plane are not the person
+# (background, outliers, ghosts): an outstretched arm or a kick reaches about 1 m.
+ROI_RADIUS_M = 1.2
+
+
+def cloud_centre(points: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Median ground-plane position ``(B, 2)`` of each cloud's real points, and which have one.
+
+    The median ignores the background and outlier points that a mean would follow; a
+    cloud with no real point gets centre 0 and ``False``.
+    """
+    xy = points[..., :2].masked_fill(~mask.unsqueeze(-1), float("nan"))
+    centre = xy.nanmedian(dim=1).values
+    valid = mask.any(dim=1)
+    return torch.where(valid.unsqueeze(-1), centre, torch.zeros_like(centre)), valid
 
 
 class CsiTokenizer(nn.Module):
@@ -62,9 +79,13 @@ class CsiTokenizer(nn.Module):
 class PointTokenizer(nn.Module):
     """A padded point cloud ``(B, P, C)`` with mask ``(B, P)`` to one token per point group.
 
-    A shared point-wise MLP (PointNet's first stage) embeds every point; consecutive
-    groups of ``group`` points are then max-pooled into one token (PointNet's symmetric
-    pooling, so a group is an unordered set). The weights do not depend on the number of
+    The cloud is first moved into the person's frame: ground-plane coordinates relative
+    to ``centre`` (the model's estimate of where the person stands, :func:`cloud_centre`),
+    points beyond :data:`ROI_RADIUS_M` of it dropped. Points are then sorted by height and
+    consecutive groups of ``group`` points form one token, so a token is a horizontal slice
+    of the body (feet, knees, hips, ... head) rather than a random subset of it. A shared
+    point-wise MLP (PointNet's first stage) embeds every point and each group is
+    max-pooled (a group is an unordered set). The weights do not depend on the number of
     points: a 64-point and a 512-point LiDAR share them, and the token count follows the
     client's resolution (8 vs 64 tokens at ``group=8``). ``group=1`` is one token per point.
     """
@@ -83,15 +104,30 @@ class PointTokenizer(nn.Module):
         )
         self.pool_proj = nn.Linear(d_model, d_model)
 
-    def forward(self, points: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """Return tokens ``(B, ceil(P / group), d)`` (zero for empty groups) and their mask."""
+    def forward(
+        self, points: Tensor, mask: Tensor, centre: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Return tokens ``(B, ceil(P / group), d)`` (zero for empty groups) and their mask.
+
+        ``centre`` ``(B, 2)`` is the person's ground-plane position; by default the median
+        of this cloud's own points.
+        """
+        if centre is None:
+            centre, _ = cloud_centre(points, mask)
         b, p, _ = points.shape
+        local = torch.cat([points[..., :2] - centre.unsqueeze(1), points[..., 2:]], dim=-1)
+        mask = mask & (local[..., :2].square().sum(-1) <= ROI_RADIUS_M**2)
+        # Height order, padding and dropped points last.
+        height = local[..., 2].masked_fill(~mask, float("inf"))
+        order = height.argsort(dim=1)
+        local = local.gather(1, order.unsqueeze(-1).expand_as(local))
+        mask = mask.gather(1, order)
         g = self.group
         pad = (-p) % g
         if pad:
-            points = torch.cat([points, points.new_zeros(b, pad, points.shape[-1])], dim=1)
+            local = torch.cat([local, local.new_zeros(b, pad, local.shape[-1])], dim=1)
             mask = torch.cat([mask, mask.new_zeros(b, pad)], dim=1)
-        features = self.mlp(points / self.scale)
+        features = self.mlp(local / self.scale)
         features = features.reshape(b, -1, g, features.shape[-1])
         point_mask = mask.reshape(b, -1, g, 1)
         pooled = features.masked_fill(~point_mask, float("-inf")).amax(dim=2)
