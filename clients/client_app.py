@@ -105,7 +105,9 @@ def train(msg: Message, context: Context) -> Message:
     modalities = local.profile.sensors.modalities
     if config.get(TRAIN_ON_UNION, False):  # the centralized oracle's one trainer
         data, modalities = _union_data(cfg, _partition(context)[1])
-        optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        optimizer = torch.optim.AdamW(
+            model.parameters(), lr=cfg.round_lr(server_round), weight_decay=cfg.weight_decay
+        )
         steps = int(config.get(UNION_STEPS, cfg.local_steps))
         result = train_pooled(
             model,
@@ -121,9 +123,10 @@ def train(msg: Message, context: Context) -> Message:
             train_set,
             steps=cfg.local_steps,
             batch_size=cfg.batch_size,
-            lr=cfg.lr,
+            lr=cfg.round_lr(server_round),
             weight_decay=cfg.weight_decay,
             generator=generator,
+            single_view=cfg.single_view,
             proximal_mu=float(config.get("proximal-mu", 0.0)),  # FedProx sends it
             correction=correction,
         )
@@ -344,7 +347,9 @@ def _privatized_state(
     return state
 
 
-@lru_cache(maxsize=4)
+# A simulation actor serves many virtual clients in turn: keep all of theirs (a few MB each),
+# or every call would simulate its client's data anew.
+@lru_cache(maxsize=64)
 def _local_data(
     cfg: UmedaConfig, partition_id: int, num_partitions: int
 ) -> tuple[ClientData, TensorData, TensorData]:

@@ -27,6 +27,9 @@ from umeda_flwr.privacy.spdp import MECHANISMS, SCOPES
 CLIENT_TYPES = ("A", "B", "C")
 
 FEATURE_REDRAW = ("fixed", "per-round")
+LR_SCHEDULES = ("cosine", "constant")
+# The cosine schedule's last rounds still train at this share of ``lr``.
+LR_FLOOR = 0.05
 NORM_ACTIONS = ("drop", "clip")
 # The file a run folder's latest checkpoint lives in (umeda_flwr/checkpoint.py writes it).
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -55,11 +58,11 @@ def _check(ok: bool, key: str, message: str) -> None:
 class DataConfig:
     """The embedded simulator's federation (run-config prefix ``data.``)."""
 
-    samples_per_client: int = 160
+    samples_per_client: int = 640
     test_fraction: float = 0.25
     dirichlet_alpha: float = 1.0
     client_types: str = "A,B,C"
-    global_test_samples: int = 192
+    global_test_samples: int = 768
 
     def __post_init__(self) -> None:
         _check(self.samples_per_client >= 8, "data.samples-per-client", "must be >= 8")
@@ -379,10 +382,12 @@ class UmedaConfig:
     fraction_train: float = 1.0
     fraction_evaluate: float = 1.0
     min_available_nodes: int = 2
-    local_steps: int = 20
+    local_steps: int = 30
     batch_size: int = 32
     lr: float = 1e-3
+    lr_schedule: str = "cosine"
     weight_decay: float = 1e-4
+    single_view: float = 0.0
     seed: int = 0
     output_dir: str = "outputs"
     run_name: str = ""
@@ -407,7 +412,13 @@ class UmedaConfig:
         _check(self.local_steps >= 1, "local-steps", "must be >= 1")
         _check(self.batch_size >= 1, "batch-size", "must be >= 1")
         _check(self.lr > 0.0, "lr", "must be > 0")
+        _check(
+            self.lr_schedule in LR_SCHEDULES,
+            "lr-schedule",
+            f"must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}",
+        )
         _check(self.weight_decay >= 0.0, "weight-decay", "must be >= 0")
+        _check(0.0 <= self.single_view <= 1.0, "single-view", "must be in [0, 1]")
         _check(self.seed >= 0, "seed", "must be >= 0")
         _check(bool(self.output_dir.strip()), "output-dir", "must not be empty")
         _check(
@@ -443,6 +454,17 @@ class UmedaConfig:
             f"{self.min_available_nodes}: a run that starts with that many nodes could never "
             "aggregate; must be in [1, min-available-nodes]",
         )
+
+    def round_lr(self, server_round: int) -> float:
+        """The clients' learning rate in ``server_round`` (1-based).
+
+        ``cosine`` decays ``lr`` over the run's rounds, from ``lr`` in round 1 to
+        ``LR_FLOOR * lr`` in the last; ``constant`` keeps ``lr``.
+        """
+        if self.lr_schedule == "constant":
+            return self.lr
+        progress = min(max(server_round - 1, 0) / max(self.num_server_rounds - 1, 1), 1.0)
+        return self.lr * (LR_FLOOR + (1 - LR_FLOOR) * 0.5 * (1 + math.cos(math.pi * progress)))
 
     def samples_clients(self) -> bool:
         """Whether rounds train or evaluate only a sample of the nodes."""

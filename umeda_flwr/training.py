@@ -18,9 +18,11 @@ from umeda_flwr import metrics
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.nn.model import ModelOutput, SensorBatch, UmedaModel
 
-# Root-relative joint errors are a few cm while location errors start at metres; without
-# the weight the pose head would learn the person's position and never the posture.
-RELATIVE_POSE_WEIGHT = 10.0
+# Squared errors in m^2 are tiny next to the action cross-entropy (a few nats): root-relative
+# joint errors are a few cm, a point cloud's location offset too. Without the weights the
+# cross-entropy dominates the shared encoder and overfits, and posture is never learned.
+RELATIVE_POSE_WEIGHT = 100.0
+LOCATION_WEIGHT = 1.0
 ACTION_LOSS_WEIGHT = 1.0
 
 
@@ -43,6 +45,7 @@ class TensorData:
             inputs={k: v[index] for k, v in b.inputs.items()},
             masks={k: v[index] for k, v in b.masks.items()},
             present={k: v[index] for k, v in b.present.items()},
+            wifi_frame=None if b.wifi_frame is None else b.wifi_frame[index],
         )
         return sub, self.pose[index], self.location[index], self.action[index]
 
@@ -58,6 +61,7 @@ def to_tensors(data: SensingData, device: str | torch.device = "cpu") -> TensorD
             inputs={k: t(v).float() for k, v in data.inputs.items()},
             masks={k: t(v).bool() for k, v in data.masks.items()},
             present={k: t(v).bool() for k, v in data.present.items()},
+            wifi_frame=None if data.wifi_frame is None else t(data.wifi_frame).float(),
         ),
         pose=t(data.pose).float(),
         location=t(data.location).float(),
@@ -75,7 +79,7 @@ def task_loss(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) 
     relative_loss = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
     action_loss = F.cross_entropy(out.action_logits, action)
     return (
-        location_loss
+        LOCATION_WEIGHT * location_loss
         + RELATIVE_POSE_WEIGHT * relative_loss.sum(-1).mean()
         + ACTION_LOSS_WEIGHT * action_loss
     )
@@ -106,8 +110,13 @@ def train_local(
     generator: torch.Generator,
     proximal_mu: float = 0.0,
     correction: dict[str, Tensor] | None = None,
+    single_view: float = 0.0,
 ) -> TrainResult:
     """Run ``steps`` AdamW steps on mini-batches of ``data``; the model is updated in place.
+
+    ``single_view > 0`` shows each multi-stream sample of a batch, with that probability,
+    through one of its streams only (:func:`single_stream_view`), so a client with
+    several sensors also teaches the model to sense with each one alone.
 
     ``proximal_mu > 0`` adds FedProx's term ``mu/2 ||w - w_0||^2`` (``w_0``: the weights at
     the call, i.e. the received global model) and ``correction`` adds SCAFFOLD's
@@ -119,6 +128,8 @@ def train_local(
         raise ValueError("cannot train on an empty dataset")
     if proximal_mu < 0:
         raise ValueError(f"proximal_mu must be >= 0, got {proximal_mu}")
+    if not 0.0 <= single_view <= 1.0:
+        raise ValueError(f"single_view must be in [0, 1], got {single_view}")
     model.train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
     named = dict(model.named_parameters())
@@ -135,6 +146,8 @@ def train_local(
         index = order[cursor : cursor + size]
         cursor += size
         batch, pose, location, action = data.take(index)
+        if single_view > 0:
+            batch = single_stream_view(batch, single_view, generator=generator)
         loss = task_loss(model(batch), pose, location, action)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -259,6 +272,31 @@ def evaluate_groups(model: UmedaModel, groups: list[TensorData]) -> dict[str, fl
     return task_metrics(joined, labels)
 
 
+def single_stream_view(
+    batch: SensorBatch, prob: float, *, generator: torch.Generator
+) -> SensorBatch:
+    """``batch`` in which each sample with several streams keeps only one, with ``prob``.
+
+    The kept stream is drawn uniformly among the sample's present ones; samples with one
+    stream, and the inputs themselves, are untouched (only ``present`` changes).
+    """
+    names = sorted(batch.present)
+    if len(names) < 2 or prob == 0.0:
+        return batch
+    present = torch.stack([batch.present[n] for n in names], dim=1)
+    chosen = (torch.rand(present.shape, generator=generator) * present).argmax(1)
+    only = torch.zeros_like(present)
+    only[torch.arange(len(present)), chosen] = True
+    narrow = (present.sum(1) > 1) & (torch.rand(len(present), generator=generator) < prob)
+    keep = torch.where(narrow.unsqueeze(1), only & present, present)
+    return SensorBatch(
+        inputs=batch.inputs,
+        masks=batch.masks,
+        present={n: keep[:, i] for i, n in enumerate(names)},
+        wifi_frame=batch.wifi_frame,
+    )
+
+
 def drop_modalities(data: TensorData, rate: float, *, generator: torch.Generator) -> TensorData:
     """A copy of ``data`` in which each present stream of a sample is dropped with ``rate``.
 
@@ -284,6 +322,7 @@ def drop_modalities(data: TensorData, rate: float, *, generator: torch.Generator
         inputs=b.inputs,
         masks=b.masks,
         present={n: keep[:, i] for i, n in enumerate(names)},
+        wifi_frame=b.wifi_frame,
     )
     return TensorData(batch=batch, pose=data.pose, location=data.location, action=data.action)
 

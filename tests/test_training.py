@@ -1,0 +1,121 @@
+"""Local training: single-stream views, the round learning rate, and that a short fit learns."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from umeda_flwr import metrics
+from umeda_flwr.config import ConfigError, ModelConfig, UmedaConfig
+from umeda_flwr.data.partition import PROFILES
+from umeda_flwr.data.synthetic import ACTIONS, simulate
+from umeda_flwr.data.types import SensingData
+from umeda_flwr.evaluation import Labels, scene_mean_prediction
+from umeda_flwr.nn.model import SensorBatch, build_model
+from umeda_flwr.training import (
+    predict,
+    single_stream_view,
+    task_metrics,
+    to_tensors,
+    train_local,
+)
+
+
+def _presence_batch(rows):
+    names = ("lidar", "mmwave", "wifi-csi")
+    present = {n: torch.tensor([r[i] for r in rows], dtype=torch.bool) for i, n in enumerate(names)}
+    return SensorBatch(inputs={}, masks={}, present=present)
+
+
+def test_single_stream_view_keeps_one_present_stream_of_multi_stream_samples():
+    rows = [(1, 1, 1), (1, 0, 1), (0, 0, 1), (1, 0, 0)] * 50
+    batch = _presence_batch(rows)
+    out = single_stream_view(batch, 1.0, generator=torch.Generator().manual_seed(0))
+    before = torch.stack([batch.present[n] for n in sorted(batch.present)], 1)
+    after = torch.stack([out.present[n] for n in sorted(out.present)], 1)
+    assert torch.equal(after.sum(1), torch.ones(len(rows), dtype=torch.long))
+    assert not (after & ~before).any()  # only streams the sample had
+    assert torch.equal(after[2::4], before[2::4]) and torch.equal(after[3::4], before[3::4])
+    # Each of a three-stream sample's streams is kept about a third of the time.
+    share = after[0::4].float().mean(0)
+    assert torch.all((share > 0.2) & (share < 0.47))
+
+
+def test_single_stream_view_probability():
+    batch = _presence_batch([(1, 1, 1)] * 2000)
+    out = single_stream_view(batch, 0.3, generator=torch.Generator().manual_seed(1))
+    narrowed = torch.stack(list(out.present.values()), 1).sum(1) == 1
+    assert abs(narrowed.float().mean().item() - 0.3) < 0.04
+    assert single_stream_view(batch, 0.0, generator=torch.Generator()) is batch
+
+
+def test_round_lr_is_cosine_from_lr_to_the_floor():
+    cfg = UmedaConfig.from_run_config({"lr": 0.002, "num-server-rounds": 5})
+    lrs = [cfg.round_lr(r) for r in range(1, 6)]
+    assert lrs[0] == pytest.approx(0.002) and lrs[-1] == pytest.approx(0.0001)
+    assert all(a > b for a, b in zip(lrs, lrs[1:], strict=False))
+    assert lrs[2] == pytest.approx(0.002 * (0.05 + 0.95 * 0.5))
+    flat = UmedaConfig.from_run_config({"lr-schedule": "constant", "num-server-rounds": 5})
+    assert {flat.round_lr(r) for r in range(1, 6)} == {flat.lr}
+    one = UmedaConfig.from_run_config({"num-server-rounds": 1})
+    assert math.isclose(one.round_lr(1), one.lr)
+
+
+@pytest.mark.parametrize(("key", "value"), [("lr-schedule", "step"), ("single-view", 1.5)])
+def test_bad_schedule_keys_name_the_key(key, value):
+    with pytest.raises(ConfigError, match=key):
+        UmedaConfig.from_run_config({key: value})
+
+
+def _profile_data(profile, n, seed, subjects):
+    rng = np.random.default_rng(seed)
+    parts = []
+    for scene in ("E01", "E02"):
+        parts.append(
+            simulate(
+                rng.integers(0, len(ACTIONS), n),
+                rng.choice(subjects, n),
+                scene=scene,
+                sensors=PROFILES[profile],
+                rng=rng,
+            )
+        )
+    return SensingData.concat(parts)
+
+
+@pytest.mark.parametrize("profile", ["A-lidar", "B"])
+def test_a_short_centralized_fit_beats_the_per_scene_mean(profile):
+    """Guards the model's sensing: if a change breaks it, this fit stops learning.
+
+    200 steps on 2 x 96 samples of two scenes, scored on unseen subjects: the model must
+    beat the per-scene mean predictor by far in MPJPE and localization, and on the dense
+    LiDAR of profile B its posture must beat the mean posture placed at the true location
+    (64 LiDAR points need more than 200 steps for that).
+    """
+    torch.manual_seed(0)
+    train = _profile_data(profile, 96, seed=1, subjects=np.arange(6))
+    test = _profile_data(profile, 64, seed=2, subjects=np.arange(100, 104))
+    cfg = ModelConfig(d_model=32, heads=2, layers=1, features=16)
+    model = build_model(cfg, num_actions=len(ACTIONS), seed=0)
+    train_local(
+        model,
+        to_tensors(train),
+        steps=200,
+        batch_size=32,
+        lr=3e-3,
+        generator=torch.Generator().manual_seed(0),
+    )
+    scores = task_metrics(predict(model, to_tensors(test)), to_tensors(test))
+    pose, location = scene_mean_prediction(Labels.of(train), test.scene)
+    assert scores["mpjpe_mm"] < 0.3 * metrics.mpjpe_mm(pose, test.pose)
+    assert scores["loc_rmse_cm"] < 0.25 * metrics.loc_rmse_cm(location, test.location)
+    if profile != "B":
+        return
+    # The mean training posture at the true location: what a model that learned only
+    # where people are would score.
+    relative = train.pose.copy()
+    relative[..., :2] -= train.location[:, None]
+    placed = relative.mean(0)[None].repeat(len(test), 0)
+    placed[..., :2] += test.location[:, None]
+    assert scores["pa_mpjpe_mm"] < metrics.pa_mpjpe_mm(placed, test.pose)
