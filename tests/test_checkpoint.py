@@ -49,6 +49,9 @@ TINY = {
     "diffusion.steps": 5,
     "diffusion.num-samples": 2,
     "privacy.rank": 2,
+    # These tests stop a run early by giving it fewer rounds; the cosine schedule depends on
+    # the run's length, so its rounds would train at other rates than the full run's.
+    "lr-schedule": "constant",
 }
 
 
