@@ -10,9 +10,11 @@ the action.
 Where a sample has a point cloud, the person is found the way a simple estimator finds
 them: the median of the points is the centre, every point stream is tokenized relative
 to it, and the location is that centre plus a learned offset (``offset_head``). A sample
-with no point cloud (Wi-Fi only, depth) regresses its location in room coordinates
-(``location_head``). Two heads, not one: averaged over clients, one head serving both
-would be pulled between a few-cm correction and a metres-wide regression.
+with no point cloud (Wi-Fi only, depth) regresses its location with ``location_head``, in
+the frame of the area its Wi-Fi link watches where the data gives one
+(``SensorBatch.wifi_frame``), else in scene coordinates. Two heads, not one: averaged
+over clients, one head serving both would be pulled between a few-cm correction and a
+metres-wide regression.
 
 Federated blocks (DESIGN.md 3.1): each SGLT layer's value projection
 ``layers.<i>.attn.value.weight`` is the kernel block ``theta_M``; every other key
@@ -42,8 +44,8 @@ OFFSET_UNIT_M = 0.25
 # Point streams whose centre anchors the location, best first (LiDAR is the denser and the
 # cleaner; radar points carry ghosts).
 ANCHOR_ORDER: tuple[str, ...] = ("lidar", "mmwave")
-# Heads: absolute location for samples without a point cloud (Wi-Fi, depth), an offset from
-# the cloud's centre for the others, and the two that every sample uses.
+# The two location heads: absolute for samples without a point cloud (Wi-Fi, depth), an
+# offset from the cloud's centre for the others.
 ABSOLUTE_LOCATION_HEAD = "location_head"
 OFFSET_HEAD = "offset_head"
 
@@ -183,9 +185,9 @@ class UmedaModel(nn.Module):
 
         The absolute head predicts in the frame of the area the sample's Wi-Fi link watches
         where it has one (``SensorBatch.wifi_frame``), so the same weights serve every
-        room; without one it predicts scene coordinates. Each head
-        runs only on its own rows, so a client none of whose samples needs a head leaves it
-        untouched (see :func:`trained_keys`).
+        room; without one it predicts scene coordinates. Each head runs only on its own
+        rows, so a client none of whose samples needs a head leaves it untouched (see
+        :func:`trained_keys`).
         """
         location = features.new_zeros(len(features), 2)
         rows = anchored.nonzero().squeeze(-1)
