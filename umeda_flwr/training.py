@@ -22,7 +22,6 @@ from umeda_flwr.nn.model import ModelOutput, SensorBatch, UmedaModel
 # joint errors are a few cm, a point cloud's location offset too. Without the weights the
 # cross-entropy dominates the shared encoder and overfits, and posture is never learned.
 RELATIVE_POSE_WEIGHT = 100.0
-LOCATION_WEIGHT = 1.0
 ACTION_LOSS_WEIGHT = 1.0
 
 
@@ -79,7 +78,7 @@ def task_loss(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) 
     relative_loss = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
     action_loss = F.cross_entropy(out.action_logits, action)
     return (
-        LOCATION_WEIGHT * location_loss
+        location_loss
         + RELATIVE_POSE_WEIGHT * relative_loss.sum(-1).mean()
         + ACTION_LOSS_WEIGHT * action_loss
     )
@@ -284,11 +283,21 @@ def single_stream_view(
     if len(names) < 2 or prob == 0.0:
         return batch
     present = torch.stack([batch.present[n] for n in names], dim=1)
-    chosen = (torch.rand(present.shape, generator=generator) * present).argmax(1)
-    only = torch.zeros_like(present)
-    only[torch.arange(len(present)), chosen] = True
+    only = _one_present_stream(present, generator)
     narrow = (present.sum(1) > 1) & (torch.rand(len(present), generator=generator) < prob)
-    keep = torch.where(narrow.unsqueeze(1), only & present, present)
+    return _with_presence(batch, names, torch.where(narrow.unsqueeze(1), only, present))
+
+
+def _one_present_stream(present: Tensor, generator: torch.Generator) -> Tensor:
+    """One present stream per sample ``(N, S)``, drawn uniformly (none for a sample with none)."""
+    scores = torch.rand(present.shape, generator=generator) * present
+    one = torch.zeros_like(present)
+    one[torch.arange(len(present)), scores.argmax(1)] = True
+    return one & present
+
+
+def _with_presence(batch: SensorBatch, names: list[str], keep: Tensor) -> SensorBatch:
+    """``batch`` with stream ``names[i]`` present where ``keep[:, i]`` is (inputs shared)."""
     return SensorBatch(
         inputs=batch.inputs,
         masks=batch.masks,
@@ -313,17 +322,8 @@ def drop_modalities(data: TensorData, rate: float, *, generator: torch.Generator
     empty = present.any(1) & ~keep.any(1)
     if bool(empty.any()):
         # Restore one random present stream of each emptied sample.
-        scores = torch.rand(present.shape, generator=generator) * present
-        restore = torch.zeros_like(present)
-        restore[torch.arange(len(present)), scores.argmax(1)] = True
-        keep = keep | (restore & empty.unsqueeze(1))
-    b = data.batch
-    batch = SensorBatch(
-        inputs=b.inputs,
-        masks=b.masks,
-        present={n: keep[:, i] for i, n in enumerate(names)},
-        wifi_frame=b.wifi_frame,
-    )
+        keep = keep | (_one_present_stream(present, generator) & empty.unsqueeze(1))
+    batch = _with_presence(data.batch, names, keep)
     return TensorData(batch=batch, pose=data.pose, location=data.location, action=data.action)
 
 

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from umeda_flwr.aggregation import modality_aware_average
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.federation import load_client, load_global, num_actions
 from umeda_flwr.evaluation import (
@@ -89,15 +90,14 @@ def _modality_aware_mean(
     state: dict[str, torch.Tensor],
     replies: Sequence[tuple[dict[str, torch.Tensor], set[str], int]],
 ) -> dict[str, torch.Tensor]:
-    new = {}
-    for key, value in state.items():
-        parts = [(local[key], n) for local, keys, n in replies if key in keys]
-        if not parts or not value.is_floating_point():
-            new[key] = value
-            continue
-        total = sum(n for _, n in parts)
-        new[key] = sum(t * (n / total) for t, n in parts)
-    return new
+    """UmedaStrategy's :func:`~umeda_flwr.aggregation.modality_aware_average`, on tensors."""
+    mean = modality_aware_average(
+        {k: v.numpy() for k, v in state.items()},
+        [{k: v.numpy() for k, v in local.items()} for local, _, _ in replies],
+        [keys for _, keys, _ in replies],
+        [n for _, _, n in replies],
+    )
+    return {k: torch.from_numpy(v) for k, v in mean.items()}
 
 
 def format_report(report: Report) -> str:
