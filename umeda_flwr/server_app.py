@@ -23,8 +23,8 @@ from umeda_flwr.checkpoint import (
     restore_strategy_state,
 )
 from umeda_flwr.config import UmedaConfig
-from umeda_flwr.data.federation import load_client, load_global, num_actions
-from umeda_flwr.evaluation import Estimates, HeldOut, Labels, Report, reference_scores, score
+from umeda_flwr.data.federation import load_global, num_actions, training_labels
+from umeda_flwr.evaluation import Estimates, HeldOut, Report, reference_scores, score
 from umeda_flwr.evaluation import merge as merge_reports
 from umeda_flwr.metering import MeteredGrid, RoundLog, instrument
 from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys
@@ -203,14 +203,7 @@ class GlobalEvaluator:
 
     def references(self, num_partitions: int) -> Report:
         """The mean and per-scene mean predictors' errors, from all clients' training labels."""
-        # Labels only, one client at a time: no client's inputs stay in memory.
-        train = Labels.join(
-            [
-                Labels.of(load_client(self.cfg, pid, num_partitions).train)
-                for pid in range(num_partitions)
-            ]
-        )
-        return reference_scores(train, self.held)
+        return reference_scores(training_labels(self.cfg, num_partitions), self.held)
 
 
 def format_round(entry: dict[str, Any], num_rounds: int) -> str:

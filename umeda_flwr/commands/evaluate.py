@@ -25,7 +25,6 @@ from umeda_flwr.commands.data import _progress
 from umeda_flwr.evaluation import (
     Estimates,
     HeldOut,
-    Labels,
     merge,
     reference_scores,
     score,
@@ -174,7 +173,7 @@ def evaluate_run(
 
     ``echo`` gets progress lines (data generation). The result is what ``--json`` prints.
     """
-    from umeda_flwr.data.federation import load_client, load_global
+    from umeda_flwr.data.federation import load_global, training_labels
     from umeda_flwr.training import predict, to_tensors
 
     run = load_run(folder)
@@ -196,10 +195,7 @@ def evaluate_run(
         f"(seed {run.cfg.seed}) ..."
     )
     pids = _progress("  clients")(range(run.num_partitions))
-    # Labels only, one client at a time (the references never look at inputs).
-    train = Labels.join(
-        [Labels.of(load_client(run.cfg, pid, run.num_partitions).train) for pid in pids]
-    )
+    train = training_labels(run.cfg, run.num_partitions, pids)
     echo(f"  {len(train)} training labels in {time.perf_counter() - start:.1f} s")
     report = merge(score(held, estimates), reference_scores(train, held))
     return {

@@ -6,10 +6,13 @@ the ServerApp run unchanged on ``dataset = "synthetic"`` and ``dataset = "mmfi"`
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.partition import ClientData, load_client_data, load_global_test
 from umeda_flwr.data.synthetic import ACTIONS
 from umeda_flwr.data.types import SensingData
+from umeda_flwr.evaluation import Labels
 
 
 def num_actions(cfg: UmedaConfig) -> int:
@@ -28,6 +31,17 @@ def load_client(cfg: UmedaConfig, partition_id: int, num_partitions: int) -> Cli
 
         return mmfi.load_client_data(partition_id, num_partitions, cfg)
     return load_client_data(partition_id, num_partitions, cfg.data, seed=cfg.seed)
+
+
+def training_labels(
+    cfg: UmedaConfig, num_partitions: int, partitions: Iterable[int] | None = None
+) -> Labels:
+    """The training labels of every client (or of ``partitions``), for the references.
+
+    Labels only, one client at a time: no client's inputs stay in memory.
+    """
+    pids = range(num_partitions) if partitions is None else partitions
+    return Labels.join([Labels.of(load_client(cfg, pid, num_partitions).train) for pid in pids])
 
 
 def load_global(cfg: UmedaConfig) -> list[tuple[str, SensingData]]:
