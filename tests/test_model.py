@@ -55,13 +55,18 @@ def test_forward_shapes_and_finite_gradients(attention):
 
 
 def _shift_head(model, head, delta):
+    module = getattr(model, head)
     with torch.no_grad():
-        getattr(model, head)[-1].bias += delta
+        (module.mlp if head == "wifi_locator" else module)[-1].bias += delta
 
 
 @pytest.mark.parametrize(
     ("modalities", "head", "unit"),
-    [(("wifi-csi",), "location_head", LOCATION_UNIT_M), (("lidar",), "offset_head", OFFSET_UNIT_M)],
+    [
+        (("wifi-csi",), "wifi_locator", LOCATION_UNIT_M),
+        (("depth",), "location_head", LOCATION_UNIT_M),
+        (("lidar",), "offset_head", OFFSET_UNIT_M),
+    ],
 )
 def test_pose_is_placed_at_the_predicted_location(modalities, head, unit):
     model = build_model(CFG, num_actions=5).eval()
@@ -83,12 +88,43 @@ def test_a_point_cloud_locates_at_its_median_plus_the_offset():
     with torch.no_grad():
         offset = OFFSET_UNIT_M * model.offset_head(_features(model, batch))
         out = model(batch)
-        # The Wi-Fi head's weights do not matter where a cloud anchors the sample.
+        # Neither the Wi-Fi locator nor the absolute head matters where a cloud anchors the
+        # sample; the locator's estimate is still returned there, for its auxiliary loss.
+        _shift_head(model, "wifi_locator", torch.tensor([5.0, 5.0]) / LOCATION_UNIT_M)
         _shift_head(model, "location_head", torch.tensor([5.0, 5.0]))
         same = model(batch)
     median = batch.inputs["lidar"][..., :2].median(dim=1).values
     assert torch.allclose(out.location, median + offset, atol=1e-5)
     assert torch.equal(out.location, same.location)
+    assert torch.equal(out.wifi_rows, torch.ones(3, dtype=torch.bool))
+    assert torch.allclose(same.wifi_location - out.wifi_location, torch.tensor([5.0, 5.0]))
+
+
+def test_wifi_locates_where_no_cloud_does_and_learns_everywhere():
+    model = build_model(CFG, num_actions=5).eval()
+    batch = _batch(modalities=("wifi-csi", "lidar"))
+    # Row 0 lost its LiDAR stream: the Wi-Fi locator places it; rows 1, 2 have a cloud.
+    batch.present["lidar"] = torch.tensor([False, True, True])
+    with torch.no_grad():
+        out = model(batch)
+        wifi = LOCATION_UNIT_M * model.wifi_locator(batch.inputs["wifi-csi"])
+    assert torch.allclose(out.location[0], wifi[0], atol=1e-6)
+    assert torch.equal(out.wifi_rows, torch.tensor([False, True, True]))
+    # Without an auxiliary row (Wi-Fi only) the output carries none.
+    assert model(_batch(modalities=("wifi-csi",))).wifi_rows is None
+
+
+def test_the_wifi_locator_reads_log_amplitude_without_the_gain():
+    from umeda_flwr.nn.tokenizers import CsiLocator
+
+    locator = CsiLocator().eval()
+    csi = torch.rand(2, 3, 114, 10, generator=torch.Generator().manual_seed(0)) + 0.1
+    with torch.no_grad():
+        a, b = locator(csi), locator(7.0 * csi)
+        # Zeros (a min-max normalized frame's minimum) stay finite.
+        c = locator(torch.cat([torch.zeros(1, 3, 114, 10), csi[:1]]))
+    assert torch.allclose(a, b, atol=1e-5)
+    assert torch.isfinite(c).all()
 
 
 def _features(model, batch):
@@ -214,7 +250,13 @@ def test_key_groups():
     assert not any(k.startswith("location_head.") for k in lidar)
     assert any(k.startswith("offset_head.") for k in lidar)
     assert not any(k.startswith("offset_head.") for k in wifi)
-    assert any(k.startswith("location_head.") for k in wifi)
+    assert any(k.startswith("wifi_locator.") for k in wifi)
+    assert not any(k.startswith("wifi_locator.") for k in lidar)
+    # The absolute head serves only samples with neither a cloud nor Wi-Fi (depth).
+    assert not any(k.startswith("location_head.") for k in wifi)
+    mixed = set(trained_keys(keys, ["wifi-csi", "lidar", "mmwave"]))
+    assert not any(k.startswith("location_head.") for k in mixed)
+    assert any(k.startswith("location_head.") for k in trained_keys(keys, ["depth"]))
 
 
 def test_random_features_are_not_parameters_and_follow_the_seed():

@@ -12,10 +12,11 @@ from umeda_flwr.data.partition import PROFILES
 from umeda_flwr.data.synthetic import ACTIONS, simulate
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.evaluation import Labels, scene_mean_prediction
-from umeda_flwr.nn.model import SensorBatch, build_model
+from umeda_flwr.nn.model import ModelOutput, SensorBatch, build_model
 from umeda_flwr.training import (
     predict,
     single_stream_view,
+    task_loss,
     task_metrics,
     to_tensors,
     train_local,
@@ -48,6 +49,22 @@ def test_single_stream_view_probability():
     narrowed = torch.stack(list(out.present.values()), 1).sum(1) == 1
     assert abs(narrowed.float().mean().item() - 0.3) < 0.04
     assert single_stream_view(batch, 0.0, generator=torch.Generator()) is batch
+
+
+def test_the_wifi_locator_is_also_fitted_where_a_cloud_locates():
+    zeros = {"pose": torch.zeros(2, 17, 3), "location": torch.zeros(2, 2)}
+    logits = torch.zeros(2, 4)
+    plain = ModelOutput(**zeros, action_logits=logits)
+    with_wifi = ModelOutput(
+        **zeros,
+        action_logits=logits,
+        wifi_location=torch.tensor([[1.0, 0.0], [3.0, 4.0]]),
+        wifi_rows=torch.tensor([False, True]),
+    )
+    labels = (torch.zeros(2, 17, 3), torch.zeros(2, 2), torch.zeros(2, dtype=torch.long))
+    # Row 1's locator misses by 5 m: 25 m^2, averaged over the batch of 2; row 0 is ignored.
+    extra = task_loss(with_wifi, *labels) - task_loss(plain, *labels)
+    assert math.isclose(float(extra), 12.5, rel_tol=1e-6)
 
 
 def test_round_lr_is_cosine_from_lr_to_the_floor():

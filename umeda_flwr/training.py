@@ -75,6 +75,11 @@ def task_loss(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) 
     terms together bound the absolute joint error.
     """
     location_loss = ((out.location - location) ** 2).sum(-1).mean()
+    if out.wifi_rows is not None and out.wifi_location is not None:
+        # The Wi-Fi locator on the rows a cloud anchors: every sample with Wi-Fi teaches it
+        # once (on the others it is the location), in the same per-sample units.
+        miss = ((out.wifi_location - location) ** 2).sum(-1)
+        location_loss = location_loss + (miss * out.wifi_rows).sum() / len(location)
     relative_loss = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
     action_loss = F.cross_entropy(out.action_logits, action)
     return (

@@ -10,11 +10,14 @@ the action.
 Where a sample has a point cloud, the person is found the way a simple estimator finds
 them: the median of the points is the centre, every point stream is tokenized relative
 to it, and the location is that centre plus a learned offset (``offset_head``). A sample
-with no point cloud (Wi-Fi only, depth) regresses its location with ``location_head``, in
-the frame of the area its Wi-Fi link watches where the data gives one
-(``SensorBatch.wifi_frame``), else in scene coordinates. Two heads, not one: averaged
-over clients, one head serving both would be pulled between a few-cm correction and a
-metres-wide regression.
+with Wi-Fi but no point cloud takes the position that ``wifi_locator`` reads from its CSI
+(:class:`~umeda_flwr.nn.tokenizers.CsiLocator`), in the frame of the area its Wi-Fi link
+watches where the data gives one (``SensorBatch.wifi_frame``), else in scene coordinates;
+the locator is trained on *every* sample with Wi-Fi (an auxiliary location term on the
+ones a cloud anchors), so a mixed client teaches it in rooms no Wi-Fi-only client sits
+in. A sample with neither (depth only) regresses its location from the encoder with
+``location_head``. Separate heads, not one: averaged over clients, one head serving all
+would be pulled between a few-cm correction and a metres-wide regression.
 
 Federated blocks (DESIGN.md 3.1): each SGLT layer's value projection
 ``layers.<i>.attn.value.weight`` is the kernel block ``theta_M``; every other key
@@ -33,7 +36,7 @@ from torch import Tensor, nn
 from umeda_flwr.config import ModelConfig
 from umeda_flwr.data.types import MODALITIES, NUM_JOINTS, POINT_MODALITIES
 from umeda_flwr.nn.attention import MultiHeadAttention
-from umeda_flwr.nn.tokenizers import build_tokenizer, cloud_centre
+from umeda_flwr.nn.tokenizers import CsiLocator, build_tokenizer, cloud_centre
 
 KERNEL_SUFFIX = ".attn.value.weight"
 # The location head predicts in units of this many metres: rooms are metres wide, and an
@@ -44,10 +47,11 @@ OFFSET_UNIT_M = 0.25
 # Point streams whose centre anchors the location, best first (LiDAR is the denser and the
 # cleaner; radar points carry ghosts).
 ANCHOR_ORDER: tuple[str, ...] = ("lidar", "mmwave")
-# The two location heads: absolute for samples without a point cloud (Wi-Fi, depth), an
-# offset from the cloud's centre for the others.
-ABSOLUTE_LOCATION_HEAD = "location_head"
+# The location heads: an offset from the cloud's centre where a cloud anchors the sample,
+# the Wi-Fi locator where Wi-Fi does, the absolute head on the encoder's features elsewhere.
 OFFSET_HEAD = "offset_head"
+WIFI_LOCATOR = "wifi_locator"
+ABSOLUTE_LOCATION_HEAD = "location_head"
 
 
 @dataclass
@@ -65,11 +69,18 @@ class SensorBatch:
 
 @dataclass
 class ModelOutput:
-    """Predictions: pose ``(B, 17, 3)`` m, location ``(B, 2)`` m, action logits ``(B, C)``."""
+    """Predictions: pose ``(B, 17, 3)`` m, location ``(B, 2)`` m, action logits ``(B, C)``.
+
+    ``wifi_location`` ``(B, 2)`` is the Wi-Fi locator's estimate on the rows ``wifi_rows``
+    where it is *not* the location (a cloud anchors them): the training loss fits it there
+    too (``umeda_flwr.training.task_loss``). None when the batch has no such row.
+    """
 
     pose: Tensor
     location: Tensor
     action_logits: Tensor
+    wifi_location: Tensor | None = None
+    wifi_rows: Tensor | None = None
 
 
 class EncoderLayer(nn.Module):
@@ -119,8 +130,9 @@ class UmedaModel(nn.Module):
         self.summary_token = nn.Parameter(0.02 * torch.randn(d))
         self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(d)
-        self.location_head = _head(2 * d, 2)
         self.offset_head = _head(2 * d, 2)
+        self.wifi_locator = CsiLocator()
+        self.location_head = _head(2 * d, 2)
         self.pose_head = _head(2 * d, NUM_JOINTS * 3)
         self.action_head = _head(2 * d, num_actions)
 
@@ -150,13 +162,17 @@ class UmedaModel(nn.Module):
         weights = mask.unsqueeze(-1).to(x.dtype)
         pooled = (x * weights).sum(1) / weights.sum(1)
         features = torch.cat([x[:, 0], pooled], dim=-1)
-        location = self._locate(features, centre, anchored, batch.wifi_frame)
+        wifi, has_wifi = self._wifi_positions(batch)
+        location = self._locate(features, centre, anchored, wifi, has_wifi)
         relative = self.pose_head(features).reshape(b, NUM_JOINTS, 3)
         offset = torch.cat([location, torch.zeros_like(location[:, :1])], dim=-1)
+        auxiliary = has_wifi & anchored
         return ModelOutput(
             pose=relative + offset.unsqueeze(1),
             location=location,
             action_logits=self.action_head(features),
+            wifi_location=wifi if bool(auxiliary.any()) else None,
+            wifi_rows=auxiliary if bool(auxiliary.any()) else None,
         )
 
     def anchor(self, batch: SensorBatch) -> tuple[Tensor, Tensor]:
@@ -178,28 +194,51 @@ class UmedaModel(nn.Module):
             anchored = anchored | valid
         return centre, anchored
 
-    def _locate(
-        self, features: Tensor, centre: Tensor, anchored: Tensor, frame: Tensor | None
-    ) -> Tensor:
-        """Centre plus offset where a cloud anchors the sample, the absolute head elsewhere.
+    def _wifi_positions(self, batch: SensorBatch) -> tuple[Tensor | None, Tensor]:
+        """The Wi-Fi locator's positions ``(B, 2)`` in the scene, and which rows have Wi-Fi.
 
-        The absolute head predicts in the frame of the area the sample's Wi-Fi link watches
-        where it has one (``SensorBatch.wifi_frame``), so the same weights serve every
-        room; without one it predicts scene coordinates. Each head runs only on its own
-        rows, so a client none of whose samples needs a head leaves it untouched (see
-        :func:`trained_keys`).
+        It predicts in the frame of the area the sample's Wi-Fi link watches where the batch
+        gives one (``SensorBatch.wifi_frame``), so the same weights serve every room; else
+        in scene coordinates.
+        """
+        name = "wifi-csi"
+        if name not in batch.inputs:
+            device = next(iter(batch.present.values())).device
+            return None, torch.zeros(len(batch), dtype=torch.bool, device=device)
+        local = LOCATION_UNIT_M * self.wifi_locator(batch.inputs[name])
+        if batch.wifi_frame is not None:
+            local = frame_to_scene(local, batch.wifi_frame)
+        return local, batch.present[name]
+
+    def _locate(
+        self,
+        features: Tensor,
+        centre: Tensor,
+        anchored: Tensor,
+        wifi: Tensor | None,
+        has_wifi: Tensor,
+    ) -> Tensor:
+        """Each sample's location: by its cloud, else by its Wi-Fi, else by the absolute head.
+
+        A cloud gives its centre plus the offset head's correction; Wi-Fi the locator's
+        position; the absolute head reads the encoder's features (scene coordinates).
+
+        The offset and absolute heads run only on their own rows, so a client none of whose
+        samples needs one leaves it untouched (see :func:`trained_keys`).
         """
         location = features.new_zeros(len(features), 2)
         rows = anchored.nonzero().squeeze(-1)
         if len(rows):
             offset = OFFSET_UNIT_M * self.offset_head(features[rows])
             location = location.index_put((rows,), centre[rows] + offset)
-        rows = (~anchored).nonzero().squeeze(-1)
+        by_wifi = ~anchored & has_wifi
+        if wifi is not None and bool(by_wifi.any()):
+            location = torch.where(by_wifi.unsqueeze(-1), wifi, location)
+        rows = (~anchored & ~by_wifi).nonzero().squeeze(-1)
         if len(rows):
-            local = LOCATION_UNIT_M * self.location_head(features[rows])
-            if frame is not None:
-                local = frame_to_scene(local, frame[rows])
-            location = location.index_put((rows,), local)
+            location = location.index_put(
+                (rows,), LOCATION_UNIT_M * self.location_head(features[rows])
+            )
         return location
 
     def redraw_features(self, seed: int) -> None:
@@ -253,17 +292,19 @@ def kernel_keys(state_keys: Iterable[str]) -> list[str]:
 def trained_keys(state_keys: Iterable[str], modalities: Iterable[str]) -> list[str]:
     """Keys that a client with sensors ``modalities`` trains.
 
-    All but other sensors' own (tokenizer, modality embedding) and the location head its
-    samples never use: a client with no point sensor never runs the offset head, and one
-    with only point sensors never the absolute head (each of its samples keeps at least one
-    stream, so each has a cloud).
+    All but other sensors' own (tokenizer, modality embedding, the Wi-Fi locator) and the
+    location heads its samples never use: a client with no point sensor never runs the
+    offset head, and one whose sensors are all point clouds or Wi-Fi never the absolute
+    head (each of its samples keeps at least one stream, so each has a cloud or Wi-Fi).
     """
     modalities = set(modalities)
     others = [m for m in MODALITIES if m not in modalities]
     skipped = [f"tokenizers.{m}." for m in others]
     if not modalities & set(POINT_MODALITIES):
         skipped.append(f"{OFFSET_HEAD}.")
-    if modalities <= set(POINT_MODALITIES):
+    if "wifi-csi" not in modalities:
+        skipped.append(f"{WIFI_LOCATOR}.")
+    if modalities <= {*POINT_MODALITIES, "wifi-csi"}:
         skipped.append(f"{ABSOLUTE_LOCATION_HEAD}.")
     own_keys = {f"modality_embedding.{m}" for m in others}
     prefixes = tuple(skipped)

@@ -76,6 +76,40 @@ class CsiTokenizer(nn.Module):
         return tokens, torch.ones(b, self.num_tokens, dtype=torch.bool, device=csi.device)
 
 
+class CsiLocator(nn.Module):
+    """Wi-Fi CSI amplitude ``(B, antennas, subcarriers, packets)`` to a ground-plane position.
+
+    A small MLP on the log amplitude over its per-sample mean, averaged over the frame's
+    packets. A body attenuates every static path whose Fresnel zone it stands in, so its
+    position is a *product* of path gains: additive in the log domain, where one layer
+    can read it. Over one frame (0.1 s) a person moves a few cm, so the packet mean keeps
+    the position and drops the noise. The output is in units of the model's location unit,
+    in the Wi-Fi link's frame (``UmedaModel`` places it).
+
+    Measured (docs/architecture.md): on Wi-Fi-only data of the four rooms, centralized,
+    the encoder's pooled features reach 0.79x the per-scene mean predictor's RMSE in 1200
+    steps, this locator 0.66x.
+    """
+
+    def __init__(self, *, antennas: int = 3, subcarriers: int = 114, hidden: int = 64) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(antennas * subcarriers, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, 2),
+        )
+
+    def forward(self, csi: Tensor) -> Tensor:
+        """Return the position ``(B, 2)`` in location units of the Wi-Fi frame."""
+        gain = csi.mean(dim=(1, 2, 3), keepdim=True).clamp_min(1e-9)
+        # Relative amplitudes below 1e-3 (a min-max normalized MM-Fi frame's zeros) clip
+        # to it: log(0) would dominate the input.
+        x = torch.log((csi / gain).clamp_min(1e-3)).mean(dim=-1)
+        return self.mlp(x.reshape(len(x), -1))
+
+
 class PointTokenizer(nn.Module):
     """A padded point cloud ``(B, P, C)`` with mask ``(B, P)`` to one token per point group.
 
