@@ -60,6 +60,20 @@ def test_client_data_is_a_pure_function_of_its_inputs():
     assert not np.array_equal(a.train.pose[:5], c.train.pose[:5])
 
 
+def test_unrendered_client_data_has_the_same_labels_and_split():
+    # Type C (pid 2): its presence draws come after the sensors, so a changed draw shows.
+    for pid in (0, 2):
+        full = load_client_data(pid, 6, CFG, seed=3)
+        bare = load_client_data(pid, 6, CFG, seed=3, render=False)
+        assert bare.train.inputs == {} and full.train.inputs
+        for split in ("train", "test"):
+            a, b = getattr(full, split), getattr(bare, split)
+            for key in ("pose", "location", "action", "scene", "subject"):
+                np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+            for name, flags in a.present.items():
+                np.testing.assert_array_equal(flags, b.present[name])
+
+
 def test_client_data_matches_its_profile():
     for pid in range(6):
         local = load_client_data(pid, 6, CFG, seed=0)

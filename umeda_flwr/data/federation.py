@@ -24,13 +24,21 @@ def num_actions(cfg: UmedaConfig) -> int:
     return len(ACTIONS)
 
 
-def load_client(cfg: UmedaConfig, partition_id: int, num_partitions: int) -> ClientData:
-    """Client ``partition_id`` of ``num_partitions``: its train and held-out splits."""
+def load_client(
+    cfg: UmedaConfig, partition_id: int, num_partitions: int, *, labels_only: bool = False
+) -> ClientData:
+    """Client ``partition_id`` of ``num_partitions``: its train and held-out splits.
+
+    ``labels_only`` skips the simulator's sensors where it can (the labels and the split
+    are the same); MM-Fi data is read whole.
+    """
     if cfg.dataset == "mmfi":
         from umeda_flwr.data import mmfi
 
         return mmfi.load_client_data(partition_id, num_partitions, cfg)
-    return load_client_data(partition_id, num_partitions, cfg.data, seed=cfg.seed)
+    return load_client_data(
+        partition_id, num_partitions, cfg.data, seed=cfg.seed, render=not labels_only
+    )
 
 
 def training_labels(
@@ -38,10 +46,12 @@ def training_labels(
 ) -> Labels:
     """The training labels of every client (or of ``partitions``), for the references.
 
-    Labels only, one client at a time: no client's inputs stay in memory.
+    Labels only, one client at a time; on the simulator its sensors are not rendered.
     """
     pids = range(num_partitions) if partitions is None else partitions
-    return Labels.join([Labels.of(load_client(cfg, pid, num_partitions).train) for pid in pids])
+    return Labels.join(
+        [Labels.of(load_client(cfg, pid, num_partitions, labels_only=True).train) for pid in pids]
+    )
 
 
 def load_global(cfg: UmedaConfig) -> list[tuple[str, SensingData]]:

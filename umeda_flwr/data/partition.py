@@ -115,15 +115,24 @@ def _action_partition(num_partitions: int, cfg: DataConfig, seed: int) -> tuple[
 
 
 def load_client_data(
-    partition_id: int, num_partitions: int, cfg: DataConfig, *, seed: int
+    partition_id: int, num_partitions: int, cfg: DataConfig, *, seed: int, render: bool = True
 ) -> ClientData:
-    """Simulate client ``partition_id``'s samples and split off its held-out part."""
+    """Simulate client ``partition_id``'s samples and split off its held-out part.
+
+    ``render=False`` gives the same labels and split without the sensor inputs.
+    """
     profile = client_profile(partition_id, num_partitions, cfg)
     actions = action_partition(num_partitions, cfg, seed)[partition_id]
     rng = np.random.default_rng([seed, _CLIENT_STREAM, partition_id])
     subjects = rng.choice(np.asarray(profile.subjects), size=len(actions))
     data = simulate(
-        actions, subjects, scene=profile.scene, sensors=profile.sensors, rng=rng, subject_seed=seed
+        actions,
+        subjects,
+        scene=profile.scene,
+        sensors=profile.sensors,
+        rng=rng,
+        subject_seed=seed,
+        render=render,
     )
     order = rng.permutation(len(data))
     n_test = max(1, int(round(cfg.test_fraction * len(data))))

@@ -618,6 +618,7 @@ def simulate(
     sensors: SensorSpec,
     rng: np.random.Generator,
     subject_seed: int = 0,
+    render: bool = True,
 ) -> SensingData:
     """Simulate one multi-modal observation per (action, subject) pair.
 
@@ -640,6 +641,10 @@ def simulate(
         does not depend on which other sensors a client has.
     subject_seed
         Population seed of :func:`make_subject`.
+    render
+        False skips the sensors (most of the cost) and returns the same labels and
+        presence flags with no inputs: every draw of ``rng`` is the same either way, so
+        a caller's later draws do not change.
 
     Returns
     -------
@@ -671,13 +676,13 @@ def simulate(
 
     names = [m for m in MODALITIES if m in sensors.modalities]
     inputs, masks = {}, {}
-    for name in names:
+    for name in names if render else ():
         stream = np.random.default_rng(streams[name])
         inputs[name], mask = _render(name, joints, velocity, room, sensors, stream)
         if mask is not None:
             masks[name] = mask
     present = _draw_presence(n, names, sensors.missing_prob, rng)
-    for name in names:
+    for name in names if render else ():
         inputs[name][~present[name]] = 0.0
         if name in POINT_CHANNELS:
             masks[name][~present[name]] = False
