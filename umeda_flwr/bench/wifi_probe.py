@@ -6,7 +6,8 @@ test), fits a small MLP (2 x 256, GELU, dropout 0.2, AdamW, 3000 steps of 64) fr
 of the mean-normalized CSI amplitude to the location, and prints its RMSE per scene and
 overall next to the per-scene mean predictor. The probe is independent of the project's
 model, so it tells whether the data or the model limits Wi-Fi localization
-(docs/architecture.md).
+(docs/architecture.md). ``--model`` fits the project's own model (default config,
+centralized, batches of 32, lr 1e-3) on the same data instead, for ``--steps`` steps.
 """
 
 from __future__ import annotations
@@ -40,12 +41,16 @@ def csi_features(csi: np.ndarray) -> torch.Tensor:
     return torch.log(x / x.mean(dim=(1, 2, 3), keepdim=True)).float().reshape(len(x), -1)
 
 
-def probe(per_room: int, *, steps: int = 3000, seed: int = 0) -> dict[str, dict[str, float]]:
-    """Probe and per-scene-mean RMSE (cm) per scene and overall."""
+def probe(
+    per_room: int, *, steps: int = 3000, seed: int = 0, estimator: str = "mlp"
+) -> dict[str, dict[str, float]]:
+    """RMSE (cm) of the probe (``"mlp"``) or the model, and of the per-scene mean, per scene."""
     train = wifi_samples(per_room, seed=1, first_subject=0)
     test = wifi_samples(250, seed=2, first_subject=1000)
+    if estimator == "model":
+        return _scores(train, test, _fit_model(train, test, steps=steps, seed=seed))
     x, x_test = csi_features(train.inputs["wifi-csi"]), csi_features(test.inputs["wifi-csi"])
-    y, y_test = torch.from_numpy(train.location), torch.from_numpy(test.location)
+    y = torch.from_numpy(train.location)
     mean = y.mean(0)
     torch.manual_seed(seed)
     net = torch.nn.Sequential(
@@ -67,7 +72,33 @@ def probe(per_room: int, *, steps: int = 3000, seed: int = 0) -> dict[str, dict[
         optimizer.step()
     net.eval()
     with torch.no_grad():
-        error = ((net(x_test) + mean - y_test) ** 2).sum(-1).numpy()
+        return _scores(train, test, (net(x_test) + mean).numpy())
+
+
+def _fit_model(train: SensingData, test: SensingData, *, steps: int, seed: int) -> np.ndarray:
+    """Locations on ``test`` of the project's model fitted on ``train`` (all three tasks)."""
+    from umeda_flwr.config import UmedaConfig
+    from umeda_flwr.nn.model import build_model
+    from umeda_flwr.training import predict, to_tensors, train_pooled
+
+    model = build_model(UmedaConfig.from_run_config({}).model, num_actions=len(ACTIONS), seed=seed)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
+    generator = torch.Generator().manual_seed(seed)
+    train_pooled(
+        model,
+        [to_tensors(train)],
+        steps=steps,
+        batch_size=32,
+        optimizer=optimizer,
+        generator=generator,
+    )
+    return predict(model, to_tensors(test)).location.numpy()
+
+
+def _scores(
+    train: SensingData, test: SensingData, location: np.ndarray
+) -> dict[str, dict[str, float]]:
+    error = ((location - test.location) ** 2).sum(-1)
     scene_mean = {s: train.location[train.scene == s].mean(0) for s in np.unique(train.scene)}
     baseline = ((test.location - np.stack([scene_mean[s] for s in test.scene])) ** 2).sum(-1)
     out = {}
@@ -89,12 +120,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--per-room", type=int, default=600)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--model", action="store_true", help="fit the project's model instead")
+    parser.add_argument("--steps", type=int, default=None, help="default: 3000 (probe), 1200")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    for name, row in probe(args.per_room).items():
+    estimator = "model" if args.model else "mlp"
+    steps = args.steps or (1200 if args.model else 3000)
+    for name, row in probe(args.per_room, steps=steps, estimator=estimator).items():
         ratio = row["probe_cm"] / row["scene_mean_cm"]
         print(
-            f"{name:8s} probe {row['probe_cm']:6.1f} cm   per-scene mean "
+            f"{name:8s} {estimator} {row['probe_cm']:6.1f} cm   per-scene mean "
             f"{row['scene_mean_cm']:6.1f} cm   ratio {ratio:.2f}"
         )
 
