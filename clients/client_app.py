@@ -56,6 +56,7 @@ from umeda_flwr.training import (
     evaluate,
     evaluate_groups,
     local_gradient,
+    make_optimizer,
     to_tensors,
     train_local,
     train_pooled,
@@ -105,8 +106,8 @@ def train(msg: Message, context: Context) -> Message:
     modalities = local.profile.sensors.modalities
     if config.get(TRAIN_ON_UNION, False):  # the centralized oracle's one trainer
         data, modalities = _union_data(cfg, _partition(context)[1])
-        optimizer = torch.optim.AdamW(
-            model.parameters(), lr=cfg.round_lr(server_round), weight_decay=cfg.weight_decay
+        optimizer = make_optimizer(
+            model, lr=cfg.round_lr(server_round), weight_decay=cfg.weight_decay
         )
         steps = int(config.get(UNION_STEPS, cfg.local_steps))
         result = train_pooled(

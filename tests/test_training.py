@@ -14,6 +14,8 @@ from umeda_flwr.data.types import SensingData
 from umeda_flwr.evaluation import Labels, scene_mean_prediction
 from umeda_flwr.nn.model import ModelOutput, SensorBatch, build_model
 from umeda_flwr.training import (
+    WIFI_LOCATOR_LR_SCALE,
+    make_optimizer,
     predict,
     single_stream_view,
     task_loss,
@@ -65,6 +67,19 @@ def test_the_wifi_locator_is_also_fitted_where_a_cloud_locates():
     # Row 1's locator misses by 5 m: 25 m^2, averaged over the batch of 2; row 0 is ignored.
     extra = task_loss(with_wifi, *labels) - task_loss(plain, *labels)
     assert math.isclose(float(extra), 12.5, rel_tol=1e-6)
+
+
+def test_the_optimizer_covers_every_parameter_once_and_speeds_up_the_wifi_locator():
+    model = build_model(ModelConfig(d_model=32, heads=2, layers=1, features=16), num_actions=4)
+    optimizer = make_optimizer(model, lr=0.01, weight_decay=0.1)
+    seen = [id(p) for group in optimizer.param_groups for p in group["params"]]
+    assert sorted(seen) == sorted(id(p) for p in model.parameters())
+    locator = {id(p) for p in model.wifi_locator.parameters()}
+    for group in optimizer.param_groups:
+        ids = {id(p) for p in group["params"]}
+        expected = 0.01 * WIFI_LOCATOR_LR_SCALE if ids <= locator else 0.01
+        assert group["lr"] == pytest.approx(expected) and group["weight_decay"] == 0.1
+        assert ids <= locator or not ids & locator
 
 
 def test_round_lr_is_cosine_from_lr_to_the_floor():

@@ -23,6 +23,11 @@ from umeda_flwr.nn.model import ModelOutput, SensorBatch, UmedaModel
 # cross-entropy dominates the shared encoder and overfits, and posture is never learned.
 RELATIVE_POSE_WEIGHT = 100.0
 ACTION_LOSS_WEIGHT = 1.0
+# The Wi-Fi locator learns at this multiple of the lr. It is a small MLP on raw CSI that only
+# the clients with Wi-Fi train, each in one room, and at the encoder's lr it was still far
+# from converged after 20 rounds: measured in the in-process harness (seed 0, test seed 5),
+# 3x takes A-wifi from 80.2 to 75.3 cm and C from 26.0 to 22.7 cm; no other profile runs it.
+WIFI_LOCATOR_LR_SCALE = 3.0
 
 
 @dataclass
@@ -103,6 +108,16 @@ class TrainResult:
     steps: int
 
 
+def make_optimizer(model: UmedaModel, *, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """AdamW over ``model``'s parameters; the Wi-Fi locator's at ``WIFI_LOCATOR_LR_SCALE x lr``."""
+    locator = {id(p) for p in model.wifi_locator.parameters()}
+    groups = [
+        {"params": [p for p in model.parameters() if id(p) not in locator], "lr": lr},
+        {"params": list(model.wifi_locator.parameters()), "lr": WIFI_LOCATOR_LR_SCALE * lr},
+    ]
+    return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay)
+
+
 def train_local(
     model: UmedaModel,
     data: TensorData,
@@ -135,7 +150,7 @@ def train_local(
     if not 0.0 <= single_view <= 1.0:
         raise ValueError(f"single_view must be in [0, 1], got {single_view}")
     model.train()
-    optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    optimizer = make_optimizer(model, lr=lr, weight_decay=weight_decay)
     named = dict(model.named_parameters())
     anchor = {k: p.detach().clone() for k, p in named.items()} if proximal_mu > 0 else {}
     unknown = sorted(set(correction or {}) - set(named))

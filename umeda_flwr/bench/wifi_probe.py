@@ -7,7 +7,8 @@ of the mean-normalized CSI amplitude to the location, and prints its RMSE per sc
 overall next to the per-scene mean predictor. The probe is independent of the project's
 model, so it tells whether the data or the model limits Wi-Fi localization
 (docs/architecture.md). ``--model`` fits the project's own model (default config,
-centralized, batches of 32, lr 1e-3) on the same data instead, for ``--steps`` steps.
+centralized, batches of 32, lr 1e-3 as a client's optimizer sets it) on the same data
+instead, for ``--steps`` steps.
 """
 
 from __future__ import annotations
@@ -79,10 +80,10 @@ def _fit_model(train: SensingData, test: SensingData, *, steps: int, seed: int) 
     """Locations on ``test`` of the project's model fitted on ``train`` (all three tasks)."""
     from umeda_flwr.config import UmedaConfig
     from umeda_flwr.nn.model import build_model
-    from umeda_flwr.training import predict, to_tensors, train_pooled
+    from umeda_flwr.training import make_optimizer, predict, to_tensors, train_pooled
 
     model = build_model(UmedaConfig.from_run_config({}).model, num_actions=len(ACTIONS), seed=seed)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
+    optimizer = make_optimizer(model, lr=1e-3, weight_decay=1e-4)
     generator = torch.Generator().manual_seed(seed)
     train_pooled(
         model,
