@@ -107,7 +107,10 @@ def train(msg: Message, context: Context) -> Message:
     if config.get(TRAIN_ON_UNION, False):  # the centralized oracle's one trainer
         data, modalities = _union_data(cfg, _partition(context)[1])
         optimizer = make_optimizer(
-            model, lr=cfg.round_lr(server_round), weight_decay=cfg.weight_decay
+            model,
+            lr=cfg.round_lr(server_round),
+            weight_decay=cfg.weight_decay,
+            locator_lr=cfg.locator_lr(server_round),
         )
         steps = int(config.get(UNION_STEPS, cfg.local_steps))
         result = train_pooled(
@@ -125,6 +128,7 @@ def train(msg: Message, context: Context) -> Message:
             steps=cfg.local_steps,
             batch_size=cfg.batch_size,
             lr=cfg.round_lr(server_round),
+            locator_lr=cfg.locator_lr(server_round),
             weight_decay=cfg.weight_decay,
             generator=generator,
             single_view=cfg.single_view,

@@ -52,6 +52,7 @@ TINY = {
     # These tests stop a run early by giving it fewer rounds; the cosine schedule depends on
     # the run's length, so its rounds would train at other rates than the full run's.
     "lr-schedule": "constant",
+    "locator-lr-schedule": "constant",
 }
 
 

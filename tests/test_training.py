@@ -83,18 +83,33 @@ def test_the_optimizer_covers_every_parameter_once_and_speeds_up_the_wifi_locato
 
 
 def test_round_lr_is_cosine_from_lr_to_the_floor():
-    cfg = UmedaConfig.from_run_config({"lr": 0.002, "num-server-rounds": 5})
+    cfg = UmedaConfig.from_run_config(
+        {"lr": 0.002, "num-server-rounds": 5, "lr-schedule": "cosine"}
+    )
     lrs = [cfg.round_lr(r) for r in range(1, 6)]
     assert lrs[0] == pytest.approx(0.002) and lrs[-1] == pytest.approx(0.0001)
     assert all(a > b for a, b in zip(lrs, lrs[1:], strict=False))
     assert lrs[2] == pytest.approx(0.002 * (0.05 + 0.95 * 0.5))
     flat = UmedaConfig.from_run_config({"lr-schedule": "constant", "num-server-rounds": 5})
     assert {flat.round_lr(r) for r in range(1, 6)} == {flat.lr}
-    one = UmedaConfig.from_run_config({"num-server-rounds": 1})
+    one = UmedaConfig.from_run_config({"num-server-rounds": 1, "lr-schedule": "cosine"})
     assert math.isclose(one.round_lr(1), one.lr)
 
 
-@pytest.mark.parametrize(("key", "value"), [("lr-schedule", "step"), ("single-view", 1.5)])
+def test_the_locator_anneals_by_default_while_the_rest_keeps_its_lr():
+    cfg = UmedaConfig.from_run_config({"lr": 0.002, "num-server-rounds": 5})
+    assert {cfg.round_lr(r) for r in range(1, 6)} == {0.002}
+    locator = [cfg.locator_lr(r) for r in range(1, 6)]
+    assert locator[0] == pytest.approx(WIFI_LOCATOR_LR_SCALE * 0.002)
+    assert locator[-1] == pytest.approx(WIFI_LOCATOR_LR_SCALE * 0.002 * 0.05)
+    flat = UmedaConfig.from_run_config({"locator-lr-schedule": "constant"})
+    assert flat.locator_lr(7) == pytest.approx(WIFI_LOCATOR_LR_SCALE * flat.lr)
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("lr-schedule", "step"), ("locator-lr-schedule", "step"), ("single-view", 1.5)],
+)
 def test_bad_schedule_keys_name_the_key(key, value):
     with pytest.raises(ConfigError, match=key):
         UmedaConfig.from_run_config({key: value})

@@ -30,6 +30,13 @@ FEATURE_REDRAW = ("fixed", "per-round")
 LR_SCHEDULES = ("cosine", "constant")
 # The cosine schedule's last rounds still train at this share of ``lr``.
 LR_FLOOR = 0.05
+# The Wi-Fi locator (nn.tokenizers.CsiLocator) learns at this multiple of ``lr``, by default
+# on the cosine schedule (``locator-lr-schedule``). Only the clients with Wi-Fi train it,
+# each in one room. Measured in the in-process harness (seed 0, test seed 5;
+# docs/architecture.md, rows h, j, l, m): 3x takes A-wifi from 80.2 to 75.3 cm; with
+# everything at a constant lr it ends at 80.6 cm, while the encoder learns posture and
+# action better at a constant lr than on the cosine schedule.
+WIFI_LOCATOR_LR_SCALE = 3.0
 NORM_ACTIONS = ("drop", "clip")
 # The file a run folder's latest checkpoint lives in (umeda_flwr/checkpoint.py writes it).
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -385,7 +392,8 @@ class UmedaConfig:
     local_steps: int = 30
     batch_size: int = 32
     lr: float = 1e-3
-    lr_schedule: str = "cosine"
+    lr_schedule: str = "constant"
+    locator_lr_schedule: str = "cosine"
     weight_decay: float = 1e-4
     single_view: float = 0.0
     seed: int = 0
@@ -416,6 +424,11 @@ class UmedaConfig:
             self.lr_schedule in LR_SCHEDULES,
             "lr-schedule",
             f"must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}",
+        )
+        _check(
+            self.locator_lr_schedule in LR_SCHEDULES,
+            "locator-lr-schedule",
+            f"must be one of {LR_SCHEDULES}, got {self.locator_lr_schedule!r}",
         )
         _check(self.weight_decay >= 0.0, "weight-decay", "must be >= 0")
         _check(0.0 <= self.single_view <= 1.0, "single-view", "must be in [0, 1]")
@@ -458,13 +471,24 @@ class UmedaConfig:
     def round_lr(self, server_round: int) -> float:
         """The clients' learning rate in ``server_round`` (1-based).
 
-        ``cosine`` decays ``lr`` over the run's rounds, from ``lr`` in round 1 to
-        ``LR_FLOOR * lr`` in the last; ``constant`` keeps ``lr``.
+        ``constant`` keeps ``lr``; ``cosine`` decays it over the run's rounds, from ``lr``
+        in round 1 to ``LR_FLOOR * lr`` in the last.
         """
         if self.lr_schedule == "constant":
             return self.lr
+        return self.lr * self._cosine(server_round)
+
+    def locator_lr(self, server_round: int) -> float:
+        """The Wi-Fi locator's learning rate, ``WIFI_LOCATOR_LR_SCALE * lr`` on its own schedule.
+
+        ``locator-lr-schedule``: cosine by default, like :meth:`round_lr`'s, or constant.
+        """
+        scale = 1.0 if self.locator_lr_schedule == "constant" else self._cosine(server_round)
+        return WIFI_LOCATOR_LR_SCALE * self.lr * scale
+
+    def _cosine(self, server_round: int) -> float:
         progress = min(max(server_round - 1, 0) / max(self.num_server_rounds - 1, 1), 1.0)
-        return self.lr * (LR_FLOOR + (1 - LR_FLOOR) * 0.5 * (1 + math.cos(math.pi * progress)))
+        return LR_FLOOR + (1 - LR_FLOOR) * 0.5 * (1 + math.cos(math.pi * progress))
 
     def samples_clients(self) -> bool:
         """Whether rounds train or evaluate only a sample of the nodes."""

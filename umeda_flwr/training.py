@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from umeda_flwr import metrics
+from umeda_flwr.config import WIFI_LOCATOR_LR_SCALE
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.nn.model import ModelOutput, SensorBatch, UmedaModel
 
@@ -23,11 +24,6 @@ from umeda_flwr.nn.model import ModelOutput, SensorBatch, UmedaModel
 # cross-entropy dominates the shared encoder and overfits, and posture is never learned.
 RELATIVE_POSE_WEIGHT = 100.0
 ACTION_LOSS_WEIGHT = 1.0
-# The Wi-Fi locator learns at this multiple of the lr. It is a small MLP on raw CSI that only
-# the clients with Wi-Fi train, each in one room, and at the encoder's lr it was still far
-# from converged after 20 rounds: measured in the in-process harness (seed 0, test seed 5),
-# 3x takes A-wifi from 80.2 to 75.3 cm and C from 26.0 to 22.7 cm; no other profile runs it.
-WIFI_LOCATOR_LR_SCALE = 3.0
 
 
 @dataclass
@@ -108,12 +104,19 @@ class TrainResult:
     steps: int
 
 
-def make_optimizer(model: UmedaModel, *, lr: float, weight_decay: float) -> torch.optim.AdamW:
-    """AdamW over ``model``'s parameters; the Wi-Fi locator's at ``WIFI_LOCATOR_LR_SCALE x lr``."""
+def make_optimizer(
+    model: UmedaModel, *, lr: float, weight_decay: float, locator_lr: float | None = None
+) -> torch.optim.AdamW:
+    """AdamW over ``model``'s parameters; the Wi-Fi locator's at ``locator_lr``.
+
+    ``locator_lr`` defaults to ``WIFI_LOCATOR_LR_SCALE * lr``; a run takes it from
+    :meth:`~umeda_flwr.config.UmedaConfig.locator_lr`.
+    """
     locator = {id(p) for p in model.wifi_locator.parameters()}
+    fast = WIFI_LOCATOR_LR_SCALE * lr if locator_lr is None else locator_lr
     groups = [
         {"params": [p for p in model.parameters() if id(p) not in locator], "lr": lr},
-        {"params": list(model.wifi_locator.parameters()), "lr": WIFI_LOCATOR_LR_SCALE * lr},
+        {"params": list(model.wifi_locator.parameters()), "lr": fast},
     ]
     return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay)
 
@@ -130,8 +133,11 @@ def train_local(
     proximal_mu: float = 0.0,
     correction: dict[str, Tensor] | None = None,
     single_view: float = 0.0,
+    locator_lr: float | None = None,
 ) -> TrainResult:
     """Run ``steps`` AdamW steps on mini-batches of ``data``; the model is updated in place.
+
+    ``locator_lr`` is the Wi-Fi locator's lr (default ``WIFI_LOCATOR_LR_SCALE * lr``).
 
     ``single_view > 0`` shows each multi-stream sample of a batch, with that probability,
     through one of its streams only (:func:`single_stream_view`), so a client with
@@ -150,7 +156,7 @@ def train_local(
     if not 0.0 <= single_view <= 1.0:
         raise ValueError(f"single_view must be in [0, 1], got {single_view}")
     model.train()
-    optimizer = make_optimizer(model, lr=lr, weight_decay=weight_decay)
+    optimizer = make_optimizer(model, lr=lr, weight_decay=weight_decay, locator_lr=locator_lr)
     named = dict(model.named_parameters())
     anchor = {k: p.detach().clone() for k, p in named.items()} if proximal_mu > 0 else {}
     unknown = sorted(set(correction or {}) - set(named))

@@ -3,7 +3,7 @@
 ``python -m umeda_flwr.bench.ablation [--rounds R] [--test-seed S] [key=value ...]`` trains
 the default 12-client federation with modality-aware FedAvg in one process: each round
 every client starts from the global weights and runs :func:`umeda_flwr.training.train_local`
-on its split (the ClientApp's own loop, lr from ``lr-schedule``), and each key is averaged
+on its split (the ClientApp's own loop and learning rates), and each key is averaged
 over the clients that trained it (``trained_keys``), weighted by examples, as UmedaStrategy
 does for every non-kernel key. It prints the per-profile scores on a global held-out set of
 people no client has (``--test-seed``) every 5 rounds, and both trivial references.
@@ -68,6 +68,7 @@ def federated_fit(
                 steps=cfg.local_steps,
                 batch_size=cfg.batch_size,
                 lr=cfg.round_lr(server_round),
+                locator_lr=cfg.locator_lr(server_round),
                 weight_decay=cfg.weight_decay,
                 generator=torch.Generator().manual_seed(int(seed)),
                 single_view=cfg.single_view,
