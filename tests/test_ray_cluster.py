@@ -31,16 +31,25 @@ from umeda_flwr.deploy.processes import snapshot, terminate
 pytestmark = pytest.mark.e2e
 
 
-def _stop_ray(temp_dir: Path) -> None:
+def _cluster_pids(temp_dir: Path, client_port: int) -> list[int]:
+    """The cluster's processes: those naming its temp dir, and its Ray Client proxy.
+
+    The proxy (``ray.util.client.server --mode=proxy``) names neither the temp dir nor a
+    loopback address, only its own port.
+    """
+    return pids_mentioning(str(temp_dir)) + pids_mentioning(f" --port={client_port} ")
+
+
+def _stop_ray(temp_dir: Path, client_port: int) -> None:
     """SIGTERM, then SIGKILL, the cluster's processes and their descendants (workers)."""
-    terminate(snapshot(pids_mentioning(str(temp_dir))), timeout=5.0)
+    terminate(snapshot(_cluster_pids(temp_dir, client_port)), timeout=5.0)
 
 
 @pytest.fixture
 def ray_head():
     # Short path: Ray puts unix sockets under it (at most 107 bytes).
     temp_dir = Path(tempfile.mkdtemp(prefix="umeda-ray-", dir="/tmp"))
-    port = free_port()
+    port, client_port = free_port(), free_port()
     cmd = [
         str(BIN / "ray"),
         "start",
@@ -53,7 +62,7 @@ def ray_head():
         "--include-dashboard=false",
         "--disable-usage-stats",
         # Every port with a fixed default gets a free one, so other Rays are not disturbed.
-        f"--ray-client-server-port={free_port()}",
+        f"--ray-client-server-port={client_port}",
         f"--dashboard-agent-listen-port={free_port()}",
         f"--dashboard-agent-grpc-port={free_port()}",
         f"--runtime-env-agent-port={free_port()}",
@@ -64,8 +73,8 @@ def ray_head():
         assert proc.returncode == 0, proc.stdout + proc.stderr
         yield f"127.0.0.1:{port}", temp_dir
     finally:
-        _stop_ray(temp_dir)
-        leftover = pids_mentioning(str(temp_dir))
+        _stop_ray(temp_dir, client_port)
+        leftover = _cluster_pids(temp_dir, client_port)
         shutil.rmtree(temp_dir, ignore_errors=True)
         assert not leftover, f"Ray processes survived: {leftover}"
 
