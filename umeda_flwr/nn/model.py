@@ -167,12 +167,13 @@ class UmedaModel(nn.Module):
         relative = self.pose_head(features).reshape(b, NUM_JOINTS, 3)
         offset = torch.cat([location, torch.zeros_like(location[:, :1])], dim=-1)
         auxiliary = has_wifi & anchored
+        fit_wifi = bool(auxiliary.any())
         return ModelOutput(
             pose=relative + offset.unsqueeze(1),
             location=location,
             action_logits=self.action_head(features),
-            wifi_location=wifi if bool(auxiliary.any()) else None,
-            wifi_rows=auxiliary if bool(auxiliary.any()) else None,
+            wifi_location=wifi if fit_wifi else None,
+            wifi_rows=auxiliary if fit_wifi else None,
         )
 
     def anchor(self, batch: SensorBatch) -> tuple[Tensor, Tensor]:
