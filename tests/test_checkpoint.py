@@ -49,10 +49,12 @@ TINY = {
     "diffusion.steps": 5,
     "diffusion.num-samples": 2,
     "privacy.rank": 2,
-    # These tests stop a run early by giving it fewer rounds; the cosine schedule depends on
-    # the run's length, so its rounds would train at other rates than the full run's.
+    # These tests stop a run early by giving it fewer rounds; the lr schedules depend on the
+    # run's length, so its rounds would train at other rates than the full run's, and its
+    # last round would add a federated evaluation that the full run has not.
     "lr-schedule": "constant",
     "locator-lr-schedule": "constant",
+    "evaluate-every": 1,
 }
 
 

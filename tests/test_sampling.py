@@ -19,6 +19,7 @@ from umeda_flwr.sampling import (
     PARTITION_RECORD,
     PartitionOrderedGrid,
     query_partitions,
+    with_evaluate_every,
     with_seeded_sampling,
 )
 
@@ -120,3 +121,20 @@ def test_client_reports_its_partition_or_says_what_is_missing():
     broken = _query({})
     assert broken.has_error()
     assert "partition-id" in broken.error.reason
+
+
+def test_clients_evaluate_every_k_rounds_and_in_the_last():
+    grid = _grid(3, id_seed=0)
+    strategy = with_evaluate_every(FedAvg(min_available_nodes=1), every=3, last_round=7)
+    sent = [
+        len(list(strategy.configure_evaluate(r, ARRAYS, ConfigRecord(), grid))) for r in range(1, 8)
+    ]
+    assert sent == [0, 0, 3, 0, 0, 3, 3]
+
+
+def test_evaluate_every_one_leaves_the_strategy_alone():
+    strategy = FedAvg(min_available_nodes=1)
+    configure = strategy.configure_evaluate
+    assert with_evaluate_every(strategy, every=1, last_round=5).configure_evaluate == configure
+    with pytest.raises(ValueError, match="evaluate-every"):
+        with_evaluate_every(strategy, every=0, last_round=5)

@@ -95,9 +95,24 @@ def test_round_lr_is_cosine_from_lr_to_the_floor():
     assert math.isclose(one.round_lr(1), one.lr)
 
 
-def test_the_locator_anneals_by_default_while_the_rest_keeps_its_lr():
+def test_late_cosine_keeps_lr_then_decays_over_the_last_quarter():
+    cfg = UmedaConfig.from_run_config(
+        {"lr": 0.002, "num-server-rounds": 20, "lr-schedule": "late-cosine"}
+    )
+    lrs = [cfg.round_lr(r) for r in range(1, 21)]
+    assert set(lrs[:15]) == {0.002}
+    assert all(a > b for a, b in zip(lrs[14:], lrs[15:], strict=False))
+    assert lrs[-1] == pytest.approx(0.0001)
+    # Round 16 is 1/5 into the decay: the cosine's value there.
+    assert lrs[15] == pytest.approx(0.002 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi / 5))))
+    short = UmedaConfig.from_run_config({"num-server-rounds": 2, "lr-schedule": "late-cosine"})
+    assert [short.round_lr(r) for r in (1, 2)] == [short.lr, pytest.approx(0.05 * short.lr)]
+
+
+def test_by_default_the_locator_anneals_all_run_and_the_rest_only_at_the_end():
     cfg = UmedaConfig.from_run_config({"lr": 0.002, "num-server-rounds": 5})
-    assert {cfg.round_lr(r) for r in range(1, 6)} == {0.002}
+    assert [cfg.round_lr(r) for r in range(1, 6)][:4] == [0.002] * 4
+    assert cfg.round_lr(5) == pytest.approx(0.0001)
     locator = [cfg.locator_lr(r) for r in range(1, 6)]
     assert locator[0] == pytest.approx(WIFI_LOCATOR_LR_SCALE * 0.002)
     assert locator[-1] == pytest.approx(WIFI_LOCATOR_LR_SCALE * 0.002 * 0.05)

@@ -27,9 +27,11 @@ from umeda_flwr.privacy.spdp import MECHANISMS, SCOPES
 CLIENT_TYPES = ("A", "B", "C")
 
 FEATURE_REDRAW = ("fixed", "per-round")
-LR_SCHEDULES = ("cosine", "constant")
+LR_SCHEDULES = ("cosine", "constant", "late-cosine")
 # The cosine schedule's last rounds still train at this share of ``lr``.
 LR_FLOOR = 0.05
+# ``late-cosine`` keeps ``lr`` for the first rounds and runs the cosine over this last share.
+LATE_DECAY_SHARE = 0.25
 # The Wi-Fi locator (nn.tokenizers.CsiLocator) learns at this multiple of ``lr``, by default
 # on the cosine schedule (``locator-lr-schedule``). Only the clients with Wi-Fi train it,
 # each in one room. Measured in the in-process harness (seed 0, test seed 5;
@@ -388,11 +390,12 @@ class UmedaConfig:
     strategy: str = "umeda"
     fraction_train: float = 1.0
     fraction_evaluate: float = 1.0
+    evaluate_every: int = 5
     min_available_nodes: int = 2
     local_steps: int = 30
     batch_size: int = 32
     lr: float = 1e-3
-    lr_schedule: str = "constant"
+    lr_schedule: str = "late-cosine"
     locator_lr_schedule: str = "cosine"
     weight_decay: float = 1e-4
     single_view: float = 0.0
@@ -416,6 +419,7 @@ class UmedaConfig:
         _check(bool(self.strategy.strip()), "strategy", "must not be empty")
         _check(0.0 < self.fraction_train <= 1.0, "fraction-train", "must be in (0, 1]")
         _check(0.0 <= self.fraction_evaluate <= 1.0, "fraction-evaluate", "must be in [0, 1]")
+        _check(self.evaluate_every >= 1, "evaluate-every", "must be >= 1")
         _check(self.min_available_nodes >= 1, "min-available-nodes", "must be >= 1")
         _check(self.local_steps >= 1, "local-steps", "must be >= 1")
         _check(self.batch_size >= 1, "batch-size", "must be >= 1")
@@ -472,22 +476,32 @@ class UmedaConfig:
         """The clients' learning rate in ``server_round`` (1-based).
 
         ``constant`` keeps ``lr``; ``cosine`` decays it over the run's rounds, from ``lr``
-        in round 1 to ``LR_FLOOR * lr`` in the last.
+        in round 1 to ``LR_FLOOR * lr`` in the last; ``late-cosine`` keeps ``lr`` and runs
+        that cosine over the last ``LATE_DECAY_SHARE`` of the rounds only.
         """
-        if self.lr_schedule == "constant":
-            return self.lr
-        return self.lr * self._cosine(server_round)
+        return self.lr * self._schedule(self.lr_schedule, server_round)
 
     def locator_lr(self, server_round: int) -> float:
         """The Wi-Fi locator's learning rate, ``WIFI_LOCATOR_LR_SCALE * lr`` on its own schedule.
 
-        ``locator-lr-schedule``: cosine by default, like :meth:`round_lr`'s, or constant.
+        ``locator-lr-schedule`` takes :meth:`round_lr`'s schedules; cosine by default.
         """
-        scale = 1.0 if self.locator_lr_schedule == "constant" else self._cosine(server_round)
+        scale = self._schedule(self.locator_lr_schedule, server_round)
         return WIFI_LOCATOR_LR_SCALE * self.lr * scale
 
-    def _cosine(self, server_round: int) -> float:
-        progress = min(max(server_round - 1, 0) / max(self.num_server_rounds - 1, 1), 1.0)
+    def _schedule(self, name: str, server_round: int) -> float:
+        """The share of the peak lr that schedule ``name`` gives ``server_round``."""
+        if name == "constant":
+            return 1.0
+        total = self.num_server_rounds
+        if name == "cosine":
+            progress = (server_round - 1) / max(total - 1, 1)
+        elif total == 1:
+            progress = 0.0
+        else:  # late-cosine: flat, then the cosine over the last LATE_DECAY_SHARE of rounds
+            start = min(round((1 - LATE_DECAY_SHARE) * total), total - 1)
+            progress = (server_round - start) / (total - start)
+        progress = min(max(progress, 0.0), 1.0)
         return LR_FLOOR + (1 - LR_FLOOR) * 0.5 * (1 + math.cos(math.pi * progress))
 
     def samples_clients(self) -> bool:

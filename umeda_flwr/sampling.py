@@ -13,6 +13,9 @@ make the draw a function of the run config alone, for Flower's strategies and a 
 
 Flower's sampler takes no generator, so reseeding the module-level one is the only hook;
 nothing else in the ServerApp draws from it.
+
+:func:`with_evaluate_every` samples the rounds instead: the clients' evaluation of their own
+held-out splits runs every ``evaluate-every`` rounds and in the last one.
 """
 
 from __future__ import annotations
@@ -103,4 +106,27 @@ def with_seeded_sampling(strategy: Strategy, seed: int) -> Strategy:
 
     strategy.configure_train = seeded("train", strategy.configure_train)  # type: ignore[method-assign]
     strategy.configure_evaluate = seeded("evaluate", strategy.configure_evaluate)  # type: ignore[method-assign]
+    return strategy
+
+
+def with_evaluate_every(strategy: Strategy, every: int, last_round: int) -> Strategy:
+    """Send evaluate messages only in rounds ``every, 2 every, ...`` and ``last_round``.
+
+    In the other rounds ``configure_evaluate`` returns no message, so Flower sends none and
+    the round records no ``fed_*`` metrics; the server's own evaluation on the global set
+    still runs every round. ``every = 1`` returns ``strategy`` unchanged. Round numbers are
+    the run's own (wrap before :func:`~umeda_flwr.checkpoint.offset_rounds`).
+    """
+    if every < 1:
+        raise ValueError(f"evaluate-every must be >= 1, got {every}")
+    if every == 1:
+        return strategy
+    configure = strategy.configure_evaluate
+
+    def configure_evaluate(server_round: int, *args: Any) -> Any:
+        if server_round % every and server_round != last_round:
+            return []
+        return configure(server_round, *args)
+
+    strategy.configure_evaluate = configure_evaluate  # type: ignore[method-assign]
     return strategy

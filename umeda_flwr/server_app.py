@@ -30,7 +30,12 @@ from umeda_flwr.metering import MeteredGrid, RoundLog, instrument
 from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys
 from umeda_flwr.privacy.spdp import scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
-from umeda_flwr.sampling import PartitionOrderedGrid, query_partitions, with_seeded_sampling
+from umeda_flwr.sampling import (
+    PartitionOrderedGrid,
+    query_partitions,
+    with_evaluate_every,
+    with_seeded_sampling,
+)
 from umeda_flwr.training import predict, to_tensors
 
 app = ServerApp()
@@ -80,7 +85,10 @@ def main(grid: Grid, context: Context) -> None:
     if cfg.samples_clients():
         # Sampled rounds train a subset: make which one a function of the seed (sampling.py).
         metered = PartitionOrderedGrid(metered, query_partitions(grid))
-    result = offset_rounds(with_seeded_sampling(validated, cfg.seed), done).start(
+    scheduled = with_evaluate_every(
+        with_seeded_sampling(validated, cfg.seed), cfg.evaluate_every, cfg.num_server_rounds
+    )
+    result = offset_rounds(scheduled, done).start(
         grid=metered,
         initial_arrays=initial,
         num_rounds=cfg.num_server_rounds - done,

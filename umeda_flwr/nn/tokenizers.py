@@ -164,9 +164,11 @@ class PointTokenizer(nn.Module):
         features = self.mlp(local / self.scale)
         features = features.reshape(b, -1, g, features.shape[-1])
         point_mask = mask.reshape(b, -1, g, 1)
-        pooled = features.masked_fill(~point_mask, float("-inf")).amax(dim=2)
+        # max() (not amax) routes the gradient by index: cheaper than amax's tie-splitting
+        # backward, and the same almost surely (float features tie with probability 0).
+        pooled = torch.where(point_mask, features, float("-inf")).max(dim=2).values
         group_mask = point_mask.any(dim=2)
-        tokens = self.pool_proj(torch.where(group_mask, pooled, torch.zeros_like(pooled)))
+        tokens = self.pool_proj(torch.where(group_mask, pooled, 0.0))
         group_mask = group_mask.squeeze(-1)
         return tokens * group_mask.unsqueeze(-1), group_mask
 
