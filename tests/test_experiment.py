@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ from umeda_flwr.experiment import (
     app_defaults,
     global_metrics,
     load_experiment,
+    packed_into_app,
     resolve,
     rounds_to_target,
     run_experiment,
@@ -274,6 +276,29 @@ def test_run_loop_resumes_forces_and_reuses(tmp_path):
     )
     assert FakeRunner.calls == []
     assert (tmp_path / "results" / "other" / "runs" / "a-seed0.json").is_file()
+
+
+def test_a_results_folder_that_flwr_run_would_pack_is_refused(tmp_path):
+    app = tmp_path / "app"
+    app.mkdir()
+    shutil.copyfile(ROOT / "pyproject.toml", app / "pyproject.toml")
+    (app / ".gitignore").write_text("# run folders\nresults/*/flwr-outputs/\n")
+    folder = _experiment_folder(tmp_path, {"a": {"strategy": "fedavg"}})
+    assert packed_into_app(app / "results" / "demo" / "flwr-outputs", app) is None
+    assert packed_into_app(tmp_path / "elsewhere" / "flwr-outputs", app) is None
+    assert packed_into_app(app / "mine" / "flwr-outputs", app) == "mine/flwr-outputs"
+    FakeRunner.calls = []
+    with pytest.raises(ExperimentError, match="mine/flwr-outputs/ inside the Flower app"):
+        run_experiment(
+            load_experiment(folder),
+            app / "mine",
+            app=app,
+            runner_factory=FakeRunner,
+            echo=lambda s: None,
+        )
+    assert FakeRunner.calls == [] and not (app / "mine").exists()
+    # Rewriting the summary runs nothing, so it is allowed there.
+    run_experiment(load_experiment(folder), app / "mine", app=app, run=False, echo=lambda s: None)
 
 
 def test_a_failing_run_does_not_stop_the_others(tmp_path):

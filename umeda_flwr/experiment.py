@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pathspec
 import tomli_w
 
 from umeda_flwr.config import UmedaConfig
@@ -317,6 +318,26 @@ def find_reusable(out: Path, config: Mapping[str, Any], supernodes: int) -> Path
     return None
 
 
+def packed_into_app(folder: Path, app: Path) -> str | None:
+    """``folder`` relative to the Flower app if ``flwr run`` would pack files in it, else None.
+
+    ``flwr run`` bundles the app folder into a FAB (Flower refuses one over 10 MB), leaving
+    out what the app's ``.gitignore`` ignores. Run folders hold weights and checkpoints,
+    so a results folder inside the app that ``.gitignore`` does not cover makes every run
+    pack the finished ones until the bundle is too big and the runs fail.
+    """
+    try:
+        relative = folder.resolve().relative_to(app.resolve())
+    except ValueError:
+        return None
+    ignore = app / ".gitignore"
+    lines = ignore.read_text(encoding="utf-8").splitlines() if ignore.is_file() else []
+    spec = pathspec.PathSpec.from_lines(
+        "gitwildmatch", [ln.strip() for ln in lines if ln.strip() and not ln.startswith("#")]
+    )
+    return None if spec.match_file((relative / "run" / "model.pt").as_posix()) else str(relative)
+
+
 def run_experiment(
     experiment: Experiment,
     out: Path,
@@ -343,8 +364,16 @@ def run_experiment(
     # Seed-major: every method gets seed 0 before any gets seed 1, so a cut-short
     # experiment still covers every method.
     plan = [(m, s, resolve(experiment, m, s, defaults)) for s in range(n_seeds) for m in chosen]
-    (out / "runs").mkdir(parents=True, exist_ok=True)
     work = out / "flwr-outputs"
+    packed = packed_into_app(work, app) if run else None
+    if packed is not None:
+        raise ExperimentError(
+            f"the run folders would go to {packed}/ inside the Flower app {app}, which its "
+            ".gitignore does not exclude: `flwr run` would pack every finished run into the "
+            "app bundle (at most 10 MB) until the runs fail. Choose --out outside the app, "
+            "or under results/ (whose flwr-outputs/ are ignored)."
+        )
+    (out / "runs").mkdir(parents=True, exist_ok=True)
     runner: FlowerRunner | None = None
     failed: list[str] = []
     try:
