@@ -62,13 +62,15 @@ def test_flwr_run_default_umeda_with_spdp_writes_results(flwr_env, tmp_path):
             "bytes_up",
             "bytes_down",
             "aggregate_s",
-            "fed_mpjpe_mm",
             "train_loss",
             "epsilon",
         ):
             assert entry[key] is not None, key
         assert entry["bytes_up"] > 0 and entry["bytes_down"] > 0
         assert {c["partition-id"] for c in entry["clients"]} == {0, 1, 2}
+    # The clients evaluate every 5th round and in the last one: here only in round 2.
+    assert results["rounds"][1].get("fed_mpjpe_mm") is None
+    assert results["rounds"][2]["fed_mpjpe_mm"] is not None
     # Per-round calibration: the worst client's cumulative epsilon grows every round.
     assert results["rounds"][1]["epsilon"] < results["rounds"][2]["epsilon"]
     final = results["final"]

@@ -106,7 +106,9 @@ def _run(env, app, run_config, supernodes):
 
 def test_run_with_faulty_nodes_drops_each_and_keeps_learning(flwr_env, faulty_app, tmp_path):
     # Execute: 6 nodes, partitions 2-5 faulty, 2 rounds.
-    config = f"{SMALL_RUN} output-dir='{tmp_path}' run-name='faults'"
+    # Clients evaluate in every round (the default is every 5th and the last), so each
+    # round's evaluate replies are checked too.
+    config = f"{SMALL_RUN} evaluate-every=1 output-dir='{tmp_path}' run-name='faults'"
     rc, log = _run(flwr_env, faulty_app, config, supernodes=6)
     (tmp_path / "flwr.log").write_text(log)
     assert rc == 0, log
