@@ -335,7 +335,8 @@ def packed_into_app(folder: Path, app: Path) -> str | None:
     spec = pathspec.GitIgnoreSpec.from_lines(
         [ln.strip() for ln in lines if ln.strip() and not ln.startswith("#")]
     )
-    return None if spec.match_file((relative / "run" / "model.pt").as_posix()) else str(relative)
+    ignored = spec.match_file((relative / "run" / "model.pt").as_posix())
+    return None if ignored else relative.as_posix()
 
 
 def run_experiment(
