@@ -332,9 +332,7 @@ def packed_into_app(folder: Path, app: Path) -> str | None:
         return None
     ignore = app / ".gitignore"
     lines = ignore.read_text(encoding="utf-8").splitlines() if ignore.is_file() else []
-    spec = pathspec.GitIgnoreSpec.from_lines(
-        [ln.strip() for ln in lines if ln.strip() and not ln.startswith("#")]
-    )
+    spec = pathspec.GitIgnoreSpec.from_lines(lines)  # skips comments and blank lines
     ignored = spec.match_file((relative / "run" / "model.pt").as_posix())
     return None if ignored else relative.as_posix()
 
