@@ -1,58 +1,56 @@
-"""ClientApp: load this node's partition, train the SGLT model locally, privatize, reply.
+"""ClientApp: load this node's partition, train the SGLT model locally, reply.
 
-The reply carries the full model state in one ArrayRecord (so every stock Flower
-strategy can aggregate it), the keys this client actually trained in a ConfigRecord
-beside it (DESIGN.md 3.8), and metrics weighted by ``num-examples``. With
-``privacy.mechanism`` set, the update ``local - global`` of the trained keys is clipped and
-noised here, on the client (SP-DP or isotropic), before it leaves the node; untrained keys
-are sent back exactly as received. The client's privacy ledger lives in
-``context.state`` and a round that would exceed its budget is refused with an error reply;
-in a resumed run (fresh ``context.state``) it starts from the release count the server sends.
-A node whose data cannot be used (load error, empty split, non-finite values) replies with an
-error naming its partition and the problem instead of crashing. Under partial participation
-the server first asks every node for its partition ID (a query message), to sample
-reproducibly (umeda_flwr/sampling.py).
+The reply carries the full model state in one ArrayRecord (so every stock Flower strategy
+can aggregate it), the keys this client actually trained in a ConfigRecord beside it
+(DESIGN.md 3.8), and metrics weighted by ``num-examples``. With ``privacy.mechanism`` set,
+:func:`clients.spdp_mod.spdp_mod` clips and noises the update before the reply leaves the
+node and refuses a round past the client's budget.
+
+Baselines that need another client routine address it by action (``train.scaffold``,
+``train.local``, ``evaluate.local``, ``train.centralized``; their strategies in
+:mod:`strategies.baselines` send those message types). A node whose data cannot be used
+(load error, empty split, non-finite values) replies with an error naming its partition and
+the problem instead of crashing. Under partial participation the server first asks every
+node for its partition ID (a query message), to sample reproducibly
+(umeda_flwr/sampling.py).
 """
 
 from __future__ import annotations
 
-import json
 from functools import lru_cache
 from logging import WARNING
 
 import numpy as np
 import torch
-from flwr.app import (
-    ArrayRecord,
-    ConfigRecord,
-    Context,
-    Error,
-    Message,
-    MetricRecord,
-    RecordDict,
-)
+from flwr.app import ArrayRecord, ConfigRecord, Context, Error, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 from flwr.common import log
 
-from strategies.baselines import (
-    GLOBAL_PREFIX,
-    KEEP_LOCAL_MODEL,
-    SCAFFOLD_C,
-    SCAFFOLD_DELTA_C,
-    TRAIN_ON_UNION,
-    UNION_STEPS,
-)
-from umeda_flwr.checkpoint import PRIOR_RELEASES_KEY
+from clients.spdp_mod import spdp_mod
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.federation import load_client, load_global, num_actions
 from umeda_flwr.data.partition import ClientData
 from umeda_flwr.data.types import SensingData
-from umeda_flwr.nn.model import UmedaModel, build_model, feature_seed, kernel_keys, trained_keys
-from umeda_flwr.privacy.accounting import Calibration, ClientAccountant
-from umeda_flwr.privacy.spdp import dp_generator, privatize_update, scope_warning, signal_basis
+from umeda_flwr.messages import (
+    CENTRALIZED,
+    CLIENT_RECORD,
+    DATA_UNUSABLE,
+    GLOBAL_PREFIX,
+    LOCAL,
+    PROXIMAL_MU,
+    SCAFFOLD,
+    SCAFFOLD_C,
+    SCAFFOLD_DELTA_C,
+    SERVER_ROUND,
+    TRAINED_RECORD,
+    UNION_STEPS,
+)
+from umeda_flwr.nn.model import UmedaModel, build_model, feature_seed, trained_keys
 from umeda_flwr.sampling import partition_query_reply
+from umeda_flwr.threads import use_threads
 from umeda_flwr.training import (
     TensorData,
+    TrainResult,
     evaluate,
     evaluate_groups,
     local_gradient,
@@ -63,64 +61,85 @@ from umeda_flwr.training import (
 )
 
 app = ClientApp()
-LEDGER_RECORD = "privacy"
 # context.state records of the baselines: the `local` client's own model, SCAFFOLD's c_i.
 LOCAL_MODEL_RECORD = "local-model"
 CONTROL_RECORD = "scaffold-ci"
-# Error code of a reply refused because the client's privacy budget is spent.
-BUDGET_EXHAUSTED = 9001
-# Error code of a reply refused because this node's data cannot be used.
-DATA_UNUSABLE = 9002
 
 
-@app.train()
+@app.train(mods=[spdp_mod])
 def train(msg: Message, context: Context) -> Message:
     """Train the received global model on the local split for ``local-steps`` steps."""
-    cfg = UmedaConfig.from_run_config(context.run_config)
+    return _train_round(msg, context)
+
+
+@app.train(SCAFFOLD, mods=[spdp_mod])
+def train_scaffold(msg: Message, context: Context) -> Message:
+    """SCAFFOLD: train with the correction ``c - c_i``; reply ``delta c_i`` too."""
+    return _train_round(msg, context, scaffold=True)
+
+
+@app.train(LOCAL, mods=[spdp_mod])
+def train_own_model(msg: Message, context: Context) -> Message:
+    """The `local` baseline: train this client's own model, kept in ``context.state``."""
+    return _train_round(msg, context, keep_local=True)
+
+
+@app.train(CENTRALIZED)
+def train_centralized(msg: Message, context: Context) -> Message:
+    """The centralized oracle: train on the union of every partition's training split."""
+    return _train_round(msg, context, union=True)
+
+
+@app.evaluate()
+def evaluate_local(msg: Message, context: Context) -> Message:
+    """Evaluate the received global model on the local held-out split."""
+    return _evaluate_round(msg, context)
+
+
+@app.evaluate(LOCAL)
+def evaluate_own_model(msg: Message, context: Context) -> Message:
+    """The `local` baseline: score this client's own model, on its split and the global set."""
+    return _evaluate_round(msg, context, keep_local=True)
+
+
+@app.query()
+def report_partition(msg: Message, context: Context) -> Message:
+    """Tell the server this node's partition, so its client sampling is reproducible."""
+    try:
+        partition_id, num_partitions = _partition(context)
+    except ValueError as err:
+        return Message(Error(code=DATA_UNUSABLE, reason=str(err)), reply_to=msg)
+    return partition_query_reply(msg, partition_id, num_partitions)
+
+
+def _train_round(
+    msg: Message,
+    context: Context,
+    *,
+    scaffold: bool = False,
+    keep_local: bool = False,
+    union: bool = False,
+) -> Message:
+    cfg = _config(context)
     try:
         local, train_set, _ = _usable_data(cfg, context, "train")
     except UnusableData as err:
         log(WARNING, "%s", err)
         return Message(Error(code=DATA_UNUSABLE, reason=str(err)), reply_to=msg)
-    server_round = int(msg.content["config"].get("server-round", 0))
-    accountant = None
-    if cfg.privacy.mechanism != "none":
-        accountant = _ledger(context, cfg, msg.content["config"], local.profile.partition_id)
-    if accountant is not None and accountant.would_exceed():
-        reason = (
-            f"privacy budget spent: epsilon {accountant.epsilon_spent():.3f} of "
-            f"{accountant.budget:g} after {accountant.releases} releases; refusing round "
-            f"{server_round}"
-        )
-        log(WARNING, "Client %d: %s", local.profile.partition_id, reason)
-        return Message(Error(code=BUDGET_EXHAUSTED, reason=reason), reply_to=msg)
-    received = msg.content["arrays"].to_torch_state_dict()
     config = msg.content["config"]
-    keep_local = bool(config.get(KEEP_LOCAL_MODEL, False))
+    server_round = int(config.get(SERVER_ROUND, 0))
+    received = msg.content["arrays"].to_torch_state_dict()
     model = _model(cfg, _own_model(context, keep_local) or received, server_round)
     correction, control = None, None
-    if SCAFFOLD_C in msg.content.array_records:
+    if scaffold:
         correction, control = _scaffold(msg.content[SCAFFOLD_C], context, model, train_set)
     seed = np.random.SeedSequence([cfg.seed, local.profile.partition_id, server_round])
     generator = torch.Generator().manual_seed(int(seed.generate_state(1)[0]))
     modalities = local.profile.sensors.modalities
-    if config.get(TRAIN_ON_UNION, False):  # the centralized oracle's one trainer
+    if union:
         data, modalities = _union_data(cfg, _partition(context)[1])
-        optimizer = make_optimizer(
-            model,
-            lr=cfg.round_lr(server_round),
-            weight_decay=cfg.weight_decay,
-            locator_lr=cfg.locator_lr(server_round),
-        )
         steps = int(config.get(UNION_STEPS, cfg.local_steps))
-        result = train_pooled(
-            model,
-            data,
-            steps=steps,
-            batch_size=cfg.batch_size,
-            optimizer=optimizer,
-            generator=generator,
-        )
+        result = _train_on_union(cfg, model, data, steps, server_round, generator)
     else:
         result = train_local(
             model,
@@ -132,49 +151,36 @@ def train(msg: Message, context: Context) -> Message:
             weight_decay=cfg.weight_decay,
             generator=generator,
             single_view=cfg.single_view,
-            proximal_mu=float(config.get("proximal-mu", 0.0)),  # FedProx sends it
+            proximal_mu=float(config.get(PROXIMAL_MU, 0.0)),  # FedProx sends it
             correction=correction,
         )
     state = model.state_dict()
     if keep_local:
         context.state[LOCAL_MODEL_RECORD] = ArrayRecord(state)
-    keys = trained_keys(state.keys(), modalities)
-    metrics = {"train-loss": result.loss, "num-examples": result.num_examples}
-    if accountant is not None:
-        stream = (local.profile.partition_id, server_round)
-        state = _privatized_state(cfg, accountant.calibration, received, state, keys, stream)
-        metrics["epsilon"] = accountant.spend()
-        context.state[LEDGER_RECORD] = ConfigRecord({"ledger": accountant.to_json()})
-    content = RecordDict(
+    trained = ConfigRecord(
         {
-            "arrays": ArrayRecord(state),
-            "metrics": MetricRecord(metrics),
-            "trained": ConfigRecord(
-                {
-                    "keys": keys,
-                    "partition-id": local.profile.partition_id,
-                    "profile": local.profile.profile,
-                }
-            ),
+            "keys": trained_keys(state.keys(), modalities),
+            "partition-id": local.profile.partition_id,
+            "profile": local.profile.profile,
         }
+    )
+    metrics = MetricRecord({"train-loss": result.loss, "num-examples": result.num_examples})
+    content = RecordDict(
+        {"arrays": ArrayRecord(state), "metrics": metrics, TRAINED_RECORD: trained}
     )
     if control is not None:
         content[SCAFFOLD_DELTA_C] = ArrayRecord(control)
     return Message(content=content, reply_to=msg)
 
 
-@app.evaluate()
-def evaluate_local(msg: Message, context: Context) -> Message:
-    """Evaluate the received global model on the local held-out split."""
-    cfg = UmedaConfig.from_run_config(context.run_config)
+def _evaluate_round(msg: Message, context: Context, *, keep_local: bool = False) -> Message:
+    cfg = _config(context)
     try:
         local, _, test_set = _usable_data(cfg, context, "test")
     except UnusableData as err:
         log(WARNING, "%s", err)
         return Message(Error(code=DATA_UNUSABLE, reason=str(err)), reply_to=msg)
-    config = msg.content["config"]
-    server_round = int(config.get("server-round", 0))
-    keep_local = bool(config.get(KEEP_LOCAL_MODEL, False))
+    server_round = int(msg.content["config"].get(SERVER_ROUND, 0))
     received = msg.content["arrays"].to_torch_state_dict()
     model = _model(cfg, _own_model(context, keep_local) or received, server_round)
     scores = evaluate(model, test_set)
@@ -186,17 +192,34 @@ def evaluate_local(msg: Message, context: Context) -> Message:
     info = ConfigRecord(
         {"partition-id": local.profile.partition_id, "profile": local.profile.profile}
     )
-    return Message(content=RecordDict({"metrics": metrics, "client": info}), reply_to=msg)
+    return Message(content=RecordDict({"metrics": metrics, CLIENT_RECORD: info}), reply_to=msg)
 
 
-@app.query()
-def report_partition(msg: Message, context: Context) -> Message:
-    """Tell the server this node's partition, so its client sampling is reproducible."""
-    try:
-        partition_id, num_partitions = _partition(context)
-    except ValueError as err:
-        return Message(Error(code=DATA_UNUSABLE, reason=str(err)), reply_to=msg)
-    return partition_query_reply(msg, partition_id, num_partitions)
+def _train_on_union(
+    cfg: UmedaConfig,
+    model: UmedaModel,
+    data: list[TensorData],
+    steps: int,
+    server_round: int,
+    generator: torch.Generator,
+) -> TrainResult:
+    optimizer = make_optimizer(
+        model,
+        lr=cfg.round_lr(server_round),
+        weight_decay=cfg.weight_decay,
+        locator_lr=cfg.locator_lr(server_round),
+    )
+    batch = cfg.batch_size
+    return train_pooled(
+        model, data, steps=steps, batch_size=batch, optimizer=optimizer, generator=generator
+    )
+
+
+def _config(context: Context) -> UmedaConfig:
+    """The run config, with this process's torch threads set from it (once; then a no-op)."""
+    cfg = UmedaConfig.from_run_config(context.run_config)
+    use_threads(cfg.client_threads)
+    return cfg
 
 
 def _own_model(context: Context, keep_local: bool) -> dict[str, torch.Tensor] | None:
@@ -252,23 +275,6 @@ def _partition(context: Context) -> tuple[int, int]:
         ) from None
 
 
-def _ledger(
-    context: Context, cfg: UmedaConfig, config: ConfigRecord, partition_id: int
-) -> ClientAccountant:
-    calibration = _calibration(cfg)
-    if LEDGER_RECORD in context.state.config_records:
-        text = str(context.state.config_records[LEDGER_RECORD]["ledger"])
-        return ClientAccountant.from_json(calibration, text)
-    accountant = ClientAccountant(calibration)
-    # A resumed run starts clients afresh; the server hands over the releases it recorded.
-    prior = config.get(PRIOR_RELEASES_KEY, [])
-    if isinstance(prior, list) and 0 <= partition_id < len(prior) and int(prior[partition_id]):
-        ledger = json.loads(accountant.to_json())
-        ledger["releases"] = int(prior[partition_id])
-        accountant = ClientAccountant.from_json(calibration, json.dumps(ledger))
-    return accountant
-
-
 class UnusableData(Exception):
     """A node's data cannot be used; the message names the partition and the problem."""
 
@@ -307,49 +313,6 @@ def data_problem(data: SensingData) -> str | None:
             bad = int(value.size - np.isfinite(value).sum())
             return f"{bad} non-finite value(s) in {name}"
     return None
-
-
-@lru_cache(maxsize=4)
-def _calibration(cfg: UmedaConfig) -> Calibration:
-    warning = scope_warning(cfg.privacy.scope)
-    if warning:
-        log(WARNING, "%s", warning)
-    return cfg.privacy_calibration()
-
-
-def _privatized_state(
-    cfg: UmedaConfig,
-    calibration: Calibration,
-    received: dict[str, torch.Tensor],
-    local: dict[str, torch.Tensor],
-    keys: list[str],
-    stream: tuple[int, int],
-) -> dict[str, torch.Tensor]:
-    """Global + privatized (local - global) on the trained keys; untrained keys as received.
-
-    ``stream`` (partition id, round) makes a test seed give every client and round its own
-    reproducible noise; without a test seed the noise is seeded by the OS's CSPRNG.
-    """
-    p = cfg.privacy
-    delta = {k: local[k] - received[k] for k in keys}
-    bases = {k: signal_basis(received[k], p.rank) for k in kernel_keys(keys)}
-    test_seed = None
-    if p.seed is not None:
-        test_seed = int(np.random.SeedSequence([p.seed, *stream]).generate_state(1)[0] >> 1)
-    upload = privatize_update(
-        delta,
-        kernel_bases=bases,
-        mechanism=p.mechanism,
-        scope=p.scope,
-        clip=p.clip,
-        sigma_sig=calibration.sigma_sig,
-        kappa=p.kappa,
-        generator=dp_generator(test_seed),
-    )
-    state = dict(received)
-    for key, value in upload.delta.items():
-        state[key] = received[key] + value
-    return state
 
 
 # A simulation actor serves many virtual clients in turn: keep all of theirs (a few MB each),

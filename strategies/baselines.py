@@ -1,8 +1,8 @@
 """Baseline strategies of the paper's main table, on Flower's own strategies where they exist.
 
-- ``fedavg`` / ``fedprox`` / ``fedadam``: Flower's :class:`FedAvg`, :class:`FedProx` and
-  :class:`FedAdam`, unchanged, with replies aggregated in a fixed order
-  (:func:`with_reply_order`) so the same seed gives the same numbers.
+- ``fedavg`` / ``fedprox`` / ``fedadam``: Flower's :class:`FedAvg` and :class:`FedProx`
+  unchanged, and FedAdam in the global model's dtypes (:class:`FedAdamSameDtypes`). The
+  run's wrapper strategy sorts their replies, so the same seed gives the same numbers.
 - ``scaffold``: :class:`ScaffoldStrategy`, control variates (Karimireddy et al. 2020,
   option I): the server's ``c`` travels with the train message, each client keeps its
   ``c_i`` in ``context.state`` and replies with ``delta c_i`` beside its model.
@@ -11,82 +11,62 @@
 - ``centralized``: :class:`CentralizedStrategy`, the oracle: one node trains the model on
   the union of every client's training split (only possible in simulation), with as many
   gradient steps per round as the federation takes in total.
+
+The baselines whose clients do something else address the ClientApp function for it by
+action (:func:`routed`: ``train.scaffold``, ``train.local`` and ``evaluate.local``,
+``train.centralized``; names in :mod:`umeda_flwr.messages`).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
 from logging import INFO
 from typing import Any
 
 import numpy as np
+import torch
 from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 from flwr.common import log
 from flwr.serverapp import Grid
-from flwr.serverapp.strategy import FedAvg, Strategy
-from flwr.serverapp.strategy.fedopt import FedOpt
+from flwr.serverapp.strategy import FedAdam, FedAvg
 
-# Train/evaluate config key that tells clients to keep and use their own model.
-KEEP_LOCAL_MODEL = "keep-local-model"
-# Records of SCAFFOLD: the server's c (to clients) and a client's delta c_i (in replies).
-SCAFFOLD_C = "scaffold-c"
-SCAFFOLD_DELTA_C = "scaffold-delta-c"
-# Train config keys of the centralized oracle's trainer node.
-TRAIN_ON_UNION = "train-on-union"
-UNION_STEPS = "union-steps"
-# Metric prefix of a local model's scores on the global held-out set.
-GLOBAL_PREFIX = "global-"
+from umeda_flwr.messages import (
+    CENTRALIZED,
+    GLOBAL_PREFIX,
+    LOCAL,
+    SCAFFOLD,
+    SCAFFOLD_C,
+    SCAFFOLD_DELTA_C,
+    UNION_STEPS,
+)
 
 
-def reply_order_key(message: Message) -> tuple[float, int]:
-    """Sort key of a reply: the client's partition id (if it says), then its node id."""
-    partition = math.inf
-    if message.has_content():
-        for record in message.content.config_records.values():
-            if "partition-id" in record:
-                partition = float(record["partition-id"])  # type: ignore[arg-type]
-                break
-    return partition, int(message.metadata.src_node_id)
+def routed(messages: Iterable[Message], action: str) -> list[Message]:
+    """``messages`` retyped to ``<type>.<action>``: the ClientApp function for ``action``."""
+    return [
+        Message(
+            content=m.content,
+            message_type=f"{m.metadata.message_type}.{action}",
+            dst_node_id=m.metadata.dst_node_id,
+        )
+        for m in messages
+    ]
 
 
-def in_reply_order(replies: Iterable[Message]) -> list[Message]:
-    """``replies`` sorted by partition id, then node id (a float sum depends on order)."""
-    return sorted(replies, key=reply_order_key)
-
-
-def with_reply_order(strategy: Strategy) -> Strategy:
-    """Make ``strategy`` aggregate its replies in :func:`in_reply_order`; returns it.
-
-    Wraps the instance's ``aggregate_train`` / ``aggregate_evaluate`` (its class, name and
-    log lines stay Flower's own), so a stock strategy becomes reproducible unchanged.
-    """
-    aggregate_train = strategy.aggregate_train
-    aggregate_evaluate = strategy.aggregate_evaluate
-
-    def ordered_train(server_round: int, replies: Iterable[Message]) -> Any:
-        return aggregate_train(server_round, in_reply_order(replies))
-
-    def ordered_evaluate(server_round: int, replies: Iterable[Message]) -> Any:
-        return aggregate_evaluate(server_round, in_reply_order(replies))
-
-    strategy.aggregate_train = ordered_train  # type: ignore[method-assign]
-    strategy.aggregate_evaluate = ordered_evaluate  # type: ignore[method-assign]
-    return strategy
-
-
-def with_global_dtypes(strategy: FedOpt) -> FedOpt:
-    """Cast what a FedOpt strategy aggregates back to the global model's dtypes; returns it.
+class FedAdamSameDtypes(FedAdam):
+    """Flower's FedAdam, with what it aggregates cast back to the global model's dtypes.
 
     Flower's FedAdam multiplies by a numpy float64 scalar, which under numpy 2 promotes a
     float32 model to float64; clients then reply float32 arrays that no longer match the
-    global model, and reply validation drops them all.
+    global model, and reply validation drops them all. Its moments are its server state.
     """
-    aggregate_train = strategy.aggregate_train
 
-    def same_dtypes(server_round: int, replies: Iterable[Message]) -> Any:
-        arrays, metrics = aggregate_train(server_round, replies)
-        reference = strategy.current_arrays
+    def aggregate_train(
+        self, server_round: int, replies: Iterable[Message]
+    ) -> tuple[ArrayRecord | None, MetricRecord | None]:
+        """FedAdam's step, in the global model's dtypes."""
+        arrays, metrics = super().aggregate_train(server_round, replies)
+        reference = self.current_arrays
         if arrays is None or reference is None:
             return arrays, metrics
         cast = {
@@ -95,8 +75,19 @@ def with_global_dtypes(strategy: FedOpt) -> FedOpt:
         }
         return ArrayRecord(cast), metrics
 
-    strategy.aggregate_train = same_dtypes  # type: ignore[method-assign]
-    return strategy
+    def state_dict(self) -> dict[str, Any]:
+        """The first and second moments (None before the first round)."""
+        return {
+            "fedopt": {
+                name: None if value is None else {k: torch.from_numpy(v) for k, v in value.items()}
+                for name, value in (("m_t", self.m_t), ("v_t", self.v_t))
+            }
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        for name, value in state["fedopt"].items():
+            setattr(self, name, None if value is None else {k: v.numpy() for k, v in value.items()})
 
 
 def _weight(content: RecordDict, key: str) -> float:
@@ -159,14 +150,14 @@ class ScaffoldStrategy(FedAvg):
         control = ArrayRecord({k: Array(np.ascontiguousarray(v)) for k, v in self.c.items()})
         for message in messages:
             message.content[SCAFFOLD_C] = control
-        return messages
+        return routed(messages, SCAFFOLD)
 
     def aggregate_train(
         self, server_round: int, replies: Iterable[Message]
     ) -> tuple[ArrayRecord | None, MetricRecord | None]:
         """Weighted mean of the models (server step eta_g) and the update of ``c``."""
         # The replies carry two ArrayRecords, which FedAvg's own check refuses.
-        valid, _ = self._check_and_log_replies(in_reply_order(replies), True, validate=False)
+        valid, _ = self._check_and_log_replies(replies, True, validate=False)
         if self._global is None or self.c is None:
             raise RuntimeError("aggregate_train called before configure_train")
         valid = [m for m in valid if self._well_formed(m)]
@@ -221,7 +212,7 @@ class ScaffoldStrategy(FedAvg):
 class LocalStrategy(FedAvg):
     """No aggregation: each client trains and keeps its own model across rounds.
 
-    Train and evaluate messages carry ``keep-local-model = True``; a client then trains
+    Train and evaluate messages go to the clients' ``local`` action: a client trains
     (and evaluates) the model in its ``context.state`` (the received initial model in
     round 1) and also scores it on the global held-out set (``global-*`` metrics). The
     global model is never updated, so the server's own global-set numbers stay those of
@@ -238,22 +229,20 @@ class LocalStrategy(FedAvg):
     def configure_train(
         self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
     ) -> Iterable[Message]:
-        """Sample like FedAvg; tell clients to train their own model."""
-        config[KEEP_LOCAL_MODEL] = True
-        return super().configure_train(server_round, arrays, config, grid)
+        """Sample like FedAvg; the clients train their own model."""
+        return routed(super().configure_train(server_round, arrays, config, grid), LOCAL)
 
     def configure_evaluate(
         self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
     ) -> Iterable[Message]:
-        """Sample like FedAvg; tell clients to evaluate their own model."""
-        config[KEEP_LOCAL_MODEL] = True
-        return super().configure_evaluate(server_round, arrays, config, grid)
+        """Sample like FedAvg; the clients evaluate their own model."""
+        return routed(super().configure_evaluate(server_round, arrays, config, grid), LOCAL)
 
     def aggregate_train(
         self, server_round: int, replies: Iterable[Message]
     ) -> tuple[ArrayRecord | None, MetricRecord | None]:
         """Only the metrics: the global model stays as it is."""
-        valid, _ = self._check_and_log_replies(in_reply_order(replies), is_train=True)
+        valid, _ = self._check_and_log_replies(replies, is_train=True)
         if not valid:
             return None, None
         contents = [m.content for m in valid]
@@ -263,7 +252,7 @@ class LocalStrategy(FedAvg):
         self, server_round: int, replies: Iterable[Message]
     ) -> MetricRecord | None:
         """Example-weighted local metrics; ``global-*`` as the plain mean over clients."""
-        valid, _ = self._check_and_log_replies(in_reply_order(replies), is_train=False)
+        valid, _ = self._check_and_log_replies(replies, is_train=False)
         if not valid:
             return None
         contents = [m.content for m in valid]
@@ -278,8 +267,8 @@ class LocalStrategy(FedAvg):
 class CentralizedStrategy(FedAvg):
     """The oracle: one model trained on the union of all clients' data, no aggregation.
 
-    Each round one node (the lowest node id) is asked, with ``train-on-union = True``, to
-    train the global model for ``union-steps = local-steps x sampled clients`` steps (the
+    Each round one node (the lowest node id) is asked, through the clients' ``centralized``
+    action, to train the global model for ``union-steps = local-steps x sampled clients`` steps (the
     federation's total number of gradient steps) on batches drawn from the union of every
     partition's training split; in simulation every node can build every partition's data.
     Its reply becomes the next model. No privacy; every node still evaluates the model on
@@ -304,21 +293,18 @@ class CentralizedStrategy(FedAvg):
         """Ask one node to train on the union of every partition's training split."""
         sampled = max(int(len(list(grid.get_node_ids())) * self.fraction_train), 1)
         steps = self.local_steps * max(sampled, self.min_train_nodes)
-        config[TRAIN_ON_UNION] = True
         config[UNION_STEPS] = steps
         messages = list(super().configure_train(server_round, arrays, config, grid))
         if not messages:
             return []
         log(INFO, "configure_train: centralized, %d steps on the union of the data", steps)
-        return [min(messages, key=lambda m: m.metadata.dst_node_id)]
+        return routed([min(messages, key=lambda m: m.metadata.dst_node_id)], CENTRALIZED)
 
 
 __all__ = [
     "CentralizedStrategy",
+    "FedAdamSameDtypes",
     "LocalStrategy",
     "ScaffoldStrategy",
-    "in_reply_order",
-    "reply_order_key",
-    "with_global_dtypes",
-    "with_reply_order",
+    "routed",
 ]

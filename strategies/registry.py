@@ -11,18 +11,18 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 
-from flwr.serverapp.strategy import FedAdam, FedAvg, FedProx, Strategy
+from flwr.serverapp.strategy import FedAvg, FedProx, Strategy
 
 from strategies.baselines import (
     CentralizedStrategy,
+    FedAdamSameDtypes,
     LocalStrategy,
     ScaffoldStrategy,
-    with_global_dtypes,
-    with_reply_order,
 )
 from strategies.umeda import UmedaStrategy
 from umeda_flwr.config import ConfigError, UmedaConfig
 from umeda_flwr.data.federation import num_actions
+from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
 from umeda_flwr.nn.model import build_model, kernel_keys
 
 StrategyFactory = Callable[[UmedaConfig], Strategy]
@@ -43,14 +43,14 @@ def register(name: str) -> Callable[[StrategyFactory], StrategyFactory]:
 
 @register("fedavg")
 def _fedavg(cfg: UmedaConfig) -> Strategy:
-    return with_reply_order(FedAvg(**sampling_kwargs(cfg)))
+    return FedAvg(**sampling_kwargs(cfg))
 
 
 @register("umeda")
 def _umeda(cfg: UmedaConfig) -> Strategy:
     keys = kernel_keys(build_model(cfg.model, num_actions=num_actions(cfg)).state_dict())
     diff = cfg.diffusion
-    aggregator = diff.aggregator(len(keys) * diff.rank**2, seed=cfg.seed)
+    aggregator = DiffGNOAggregator.from_config(diff, len(keys) * diff.rank**2, seed=cfg.seed)
     return UmedaStrategy(
         kernel_keys=keys,
         kernel_aggregation=cfg.aggregation.kernel,
@@ -64,15 +64,14 @@ def _umeda(cfg: UmedaConfig) -> Strategy:
 
 @register("fedprox")
 def _fedprox(cfg: UmedaConfig) -> Strategy:
-    return with_reply_order(FedProx(proximal_mu=cfg.baseline.proximal_mu, **sampling_kwargs(cfg)))
+    return FedProx(proximal_mu=cfg.baseline.proximal_mu, **sampling_kwargs(cfg))
 
 
 @register("fedadam")
 def _fedadam(cfg: UmedaConfig) -> Strategy:
-    strategy = FedAdam(
+    return FedAdamSameDtypes(
         eta=cfg.baseline.server_lr, tau=cfg.baseline.server_tau, **sampling_kwargs(cfg)
     )
-    return with_reply_order(with_global_dtypes(strategy))
 
 
 @register("scaffold")
@@ -89,8 +88,7 @@ def _local(cfg: UmedaConfig) -> Strategy:
 
 @register("centralized")
 def _centralized(cfg: UmedaConfig) -> Strategy:
-    strategy = CentralizedStrategy(local_steps=cfg.local_steps, **sampling_kwargs(cfg))
-    return with_reply_order(strategy)
+    return CentralizedStrategy(local_steps=cfg.local_steps, **sampling_kwargs(cfg))
 
 
 @register("dp-fedavg")
@@ -101,7 +99,7 @@ def _dp_fedavg(cfg: UmedaConfig) -> Strategy:
         "privacy.mechanism",
         "strategy 'dp-fedavg' needs privacy.mechanism='isotropic'",
     )
-    return with_reply_order(FedAvg(**sampling_kwargs(cfg)))
+    return FedAvg(**sampling_kwargs(cfg))
 
 
 @register("umeda-no-sglt")

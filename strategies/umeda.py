@@ -18,18 +18,15 @@ from flwr.common import log
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg
 
-from strategies.validation import ReplyRules, with_validation
 from umeda_flwr.aggregation import (
-    KERNEL_AGGREGATIONS,
-    RESIDUALS,
     SPECTRAL_AGGREGATIONS,
     aggregate_kernels,
     array_values,
     modality_aware_average,
 )
+from umeda_flwr.config import KERNEL_AGGREGATIONS, RESIDUALS
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
-
-TRAINED_RECORD = "trained"
+from umeda_flwr.messages import TRAINED_RECORD
 
 
 class UmedaStrategy(FedAvg):
@@ -54,9 +51,6 @@ class UmedaStrategy(FedAvg):
         weighted mean of the out-of-subspace part of the updates.
     aggregator
         The Diff-GNO aggregator (kept across rounds); built with defaults if None.
-    validation
-        Reply rules (:mod:`strategies.validation`) checked before aggregation; None leaves
-        it to the caller (the ServerApp validates every strategy with the run's rules).
     **fedavg_kwargs
         Sampling and record-key arguments of :class:`flwr.serverapp.strategy.FedAvg`.
 
@@ -71,7 +65,6 @@ class UmedaStrategy(FedAvg):
         eta_s: float = 1.0,
         residual: str = "drop",
         aggregator: DiffGNOAggregator | None = None,
-        validation: ReplyRules | None = None,
         **fedavg_kwargs: Any,
     ) -> None:
         super().__init__(**fedavg_kwargs)
@@ -95,8 +88,14 @@ class UmedaStrategy(FedAvg):
         self.residual = residual
         self.aggregator = aggregator or DiffGNOAggregator(len(self.kernel_keys) * rank * rank)
         self._global: dict[str, np.ndarray] | None = None
-        if validation is not None:
-            with_validation(self, validation)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The server state a resumed run needs: the Diff-GNO score model and optimizer."""
+        return {"diffgno": self.aggregator.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        self.aggregator.load_state_dict(state["diffgno"])
 
     def summary(self) -> None:
         """Log the strategy's settings, Flower style."""
@@ -148,7 +147,7 @@ class UmedaStrategy(FedAvg):
         keys = other if spectral else list(self._global)
         new = modality_aware_average(self._global, states, trained, weights, keys=keys)
         if spectral:
-            kernels, _ = aggregate_kernels(
+            kernels = aggregate_kernels(
                 {k: self._global[k] for k in self.kernel_keys},
                 [{k: s[k] for k in self.kernel_keys} for s in states],
                 weights,

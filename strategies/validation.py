@@ -1,10 +1,9 @@
 """Reply validation: drop what a broken or hostile client sends before any strategy sees it.
 
-DESIGN.md section 8. :func:`with_validation` installs a :class:`ReplyValidator` on any Flower
-:class:`~flwr.serverapp.strategy.Strategy` (ours, Flower's, a user's). It wraps the instance's
-``configure_*`` methods, to remember which nodes were asked and the global arrays they were
-sent, and its ``aggregate_*`` methods, to hand the inner strategy only replies that pass
-:class:`ReplyRules`:
+DESIGN.md section 8. The run's wrapper strategy (:class:`strategies.run.RunStrategy`) holds a
+:class:`ReplyValidator` for whatever strategy it wraps (ours, Flower's, a user's): it records
+which nodes each ``configure_*`` asked and the global arrays they were sent, and hands the
+inner strategy's ``aggregate_*`` only the replies that pass :class:`ReplyRules`:
 
 - an error reply, or no reply at all from a node that was asked (timeout, lost node);
 - no ``arrays`` ArrayRecord (train), or not exactly one MetricRecord (other ArrayRecords,
@@ -20,12 +19,8 @@ Each dropped reply gets one log line naming the node (and its partition id when 
 said or once said it) and the reason; dropped replies' metrics are not averaged. Replies that
 pass are sorted by (partition id, node id), so float sums do not depend on arrival order,
 and their MetricRecords are cut to the keys all of them share (Flower's FedAvg insists on
-equal keys). If fewer than ``min_valid_replies`` remain, ``aggregate_train`` returns
-``(None, None)`` and Flower's loop keeps the previous global model; the log says so.
-
-A wrapper *class* would change the name Flower's ``start()`` logs and break
-``isinstance`` checks on the strategy; patching the instance keeps both, like
-:func:`umeda_flwr.metering.instrument`.
+equal keys). If fewer than ``min_valid_replies`` remain, the wrapper's ``aggregate_train``
+returns ``(None, None)`` and Flower's loop keeps the previous global model; the log says so.
 """
 
 from __future__ import annotations
@@ -36,16 +31,14 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from logging import INFO, WARNING
-from typing import Any
 
 import numpy as np
-from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord
+from flwr.app import Array, ArrayRecord, Message, MetricRecord
 from flwr.common import log
-from flwr.serverapp import Grid
-from flwr.serverapp.strategy import Strategy
 
 from umeda_flwr.aggregation import array_values
 from umeda_flwr.config import NORM_ACTIONS, UmedaConfig
+from umeda_flwr.privacy.accounting import run_calibration
 
 # Tail of the Gaussian noise norm: an honest client's ||noise|| exceeds
 # sqrt(tr Sigma) + NOISE_TAIL * sigma_max with probability <= exp(-NOISE_TAIL**2 / 2) = e^-50.
@@ -198,10 +191,6 @@ class ReplyValidator:
             if record is not None:
                 self._reference = {k: array_values(v) for k, v in record.items()}
         return messages
-
-    def set_reference(self, arrays: Mapping[str, np.ndarray]) -> None:
-        """Set the global arrays replies are checked against (``expect`` does it per round)."""
-        self._reference = {k: np.asarray(v) for k, v in arrays.items()}
 
     def filter(self, server_round: int, phase: str, replies: Iterable[Message]) -> list[Message]:
         """The replies that pass, sorted by (partition id, node id); logs every drop."""
@@ -446,7 +435,7 @@ def rules_from_config(
     elif p.mechanism != "none":
         kernels = set(kernel_keys)
         keys = set(sizes) if p.scope == "all" else kernels & set(sizes)
-        sigma = cfg.privacy_calibration().sigma_sig
+        sigma = run_calibration(cfg).sigma_sig
         std = {
             k: sigma * (p.kappa if p.mechanism == "spdp" and k in kernels else 1.0) for k in keys
         }
@@ -463,73 +452,6 @@ def rules_from_config(
     )
 
 
-def with_validation(
-    strategy: Strategy,
-    rules: ReplyRules | None = None,
-    *,
-    on_drop: Callable[[Drop], None] | None = None,
-) -> Strategy:
-    """Validate every reply ``strategy`` aggregates; returns the same (patched) strategy.
-
-    Works for any Flower Strategy. Calling it again on a validated strategy only replaces
-    the rules (and ``on_drop`` if given), so replies are never checked twice.
-    """
-    rules = ReplyRules() if rules is None else rules
-    existing = getattr(strategy, "reply_validator", None)
-    if isinstance(existing, ReplyValidator):
-        existing.rules = rules
-        existing.on_drop = on_drop or existing.on_drop
-        return strategy
-    validator = ReplyValidator(
-        rules,
-        arrayrecord_key=getattr(strategy, "arrayrecord_key", "arrays"),
-        weighted_by_key=getattr(strategy, "weighted_by_key", "num-examples"),
-        on_drop=on_drop,
-    )
-    configure_train, configure_evaluate = strategy.configure_train, strategy.configure_evaluate
-    aggregate_train, aggregate_evaluate = strategy.aggregate_train, strategy.aggregate_evaluate
-
-    def validated_configure_train(
-        server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
-    ) -> Iterable[Message]:
-        return validator.expect("train", configure_train(server_round, arrays, config, grid))
-
-    def validated_configure_evaluate(
-        server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
-    ) -> Iterable[Message]:
-        return validator.expect("evaluate", configure_evaluate(server_round, arrays, config, grid))
-
-    def validated_aggregate_train(server_round: int, replies: Iterable[Message]) -> Any:
-        replies = list(replies)
-        valid = validator.filter(server_round, "train", replies)
-        if len(valid) < validator.rules.min_valid_replies:
-            log(
-                WARNING,
-                "Reply validation: round %d: %d of %d train replies are valid, fewer than the "
-                "%d needed; keeping the previous global model",
-                server_round,
-                len(valid),
-                len(replies) + sum(d.kind == MISSING for d in validator.drops),
-                validator.rules.min_valid_replies,
-            )
-            return None, None
-        return aggregate_train(server_round, valid)
-
-    def validated_aggregate_evaluate(server_round: int, replies: Iterable[Message]) -> Any:
-        valid = validator.filter(server_round, "evaluate", replies)
-        if not valid:
-            log(INFO, "Reply validation: round %d: no valid evaluate replies", server_round)
-            return None
-        return aggregate_evaluate(server_round, valid)
-
-    strategy.configure_train = validated_configure_train  # type: ignore[method-assign]
-    strategy.configure_evaluate = validated_configure_evaluate  # type: ignore[method-assign]
-    strategy.aggregate_train = validated_aggregate_train  # type: ignore[method-assign]
-    strategy.aggregate_evaluate = validated_aggregate_evaluate  # type: ignore[method-assign]
-    strategy.reply_validator = validator  # type: ignore[attr-defined]
-    return strategy
-
-
 __all__ = [
     "NORM_ACTIONS",
     "Drop",
@@ -537,5 +459,4 @@ __all__ = [
     "ReplyValidator",
     "noise_norm_bound",
     "rules_from_config",
-    "with_validation",
 ]

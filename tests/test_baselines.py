@@ -19,21 +19,12 @@ from flwr.serverapp.strategy import FedAdam, FedAvg, FedProx
 
 from clients.client_app import CONTROL_RECORD, _scaffold
 from strategies import build_strategy
-from strategies.baselines import (
-    KEEP_LOCAL_MODEL,
-    SCAFFOLD_C,
-    SCAFFOLD_DELTA_C,
-    TRAIN_ON_UNION,
-    UNION_STEPS,
-    CentralizedStrategy,
-    LocalStrategy,
-    ScaffoldStrategy,
-    in_reply_order,
-    with_reply_order,
-)
+from strategies.baselines import CentralizedStrategy, LocalStrategy, ScaffoldStrategy
+from strategies.run import RunStrategy
 from tests.support import reply_metadata
 from umeda_flwr.config import ConfigError, UmedaConfig
 from umeda_flwr.data.partition import load_client_data
+from umeda_flwr.messages import SCAFFOLD_C, SCAFFOLD_DELTA_C, UNION_STEPS
 from umeda_flwr.nn.model import build_model
 from umeda_flwr.training import (
     TensorData,
@@ -83,15 +74,6 @@ class FakeGrid:
 # -- reply order -------------------------------------------------------------------------
 
 
-def test_replies_are_sorted_by_partition_then_node():
-    replies = [
-        _reply({"w": np.zeros(1, np.float32)}, 1, node, pid)
-        for node, pid in [(50, 2), (7, 0), (9, 2), (3, 1)]
-    ]
-    order = [(m.metadata.src_node_id) for m in in_reply_order(replies)]
-    assert order == [7, 3, 9, 50]
-
-
 def test_fedavg_gives_bitwise_equal_results_for_any_arrival_order():
     # Prepare: values whose float32 sum depends on the order of addition.
     rng = np.random.default_rng(0)
@@ -104,7 +86,7 @@ def test_fedavg_gives_bitwise_equal_results_for_any_arrival_order():
         )
         for i in range(12)
     ]
-    strategy = with_reply_order(FedAvg())
+    strategy = RunStrategy(FedAvg(), num_rounds=1)  # the wrapper every run's strategy runs in
     results = []
     for seed in range(5):
         shuffled = list(replies)
@@ -115,7 +97,10 @@ def test_fedavg_gives_bitwise_equal_results_for_any_arrival_order():
     # Assert
     for other in results[1:]:
         assert np.array_equal(results[0], other)
-    assert type(strategy) is FedAvg  # still Flower's own class
+    # Without the wrapper the sum does depend on the order (so the test can fail).
+    plain = [FedAvg().aggregate_train(1, list(reversed(replies)))[0]["w"].numpy()]
+    plain.append(FedAvg().aggregate_train(1, replies)[0]["w"].numpy())
+    assert not np.array_equal(plain[0], plain[1])
 
 
 # -- registry ----------------------------------------------------------------------------
@@ -130,7 +115,7 @@ def test_registry_builds_every_baseline_with_flowers_strategies():
     adam = build_strategy(
         _cfg(strategy="fedadam", **{"baseline.server-lr": 0.05, "baseline.server-tau": 0.01})
     )
-    assert type(adam) is FedAdam and adam.eta == 0.05 and adam.tau == 0.01
+    assert isinstance(adam, FedAdam) and adam.eta == 0.05 and adam.tau == 0.01
     assert isinstance(build_strategy(_cfg(strategy="scaffold")), ScaffoldStrategy)
     assert isinstance(build_strategy(_cfg(strategy="local")), LocalStrategy)
     assert isinstance(build_strategy(_cfg(strategy="centralized")), CentralizedStrategy)
@@ -356,7 +341,7 @@ def test_local_strategy_keeps_the_global_model_and_means_global_metrics(task_ide
     msgs = strategy.configure_train(
         1, _rec({"w": np.zeros(1, np.float32)}), ConfigRecord(), FakeGrid([1, 2])
     )
-    assert all(m.content["config"][KEEP_LOCAL_MODEL] for m in msgs)
+    assert all(m.metadata.message_type == "train.local" for m in msgs)
     replies = [_reply({"w": np.ones(1, np.float32)}, n, i, i) for i, n in ((1, 10), (2, 30))]
     arrays, metrics = strategy.aggregate_train(1, replies)
     assert arrays is None and metrics["train-loss"] == pytest.approx(1.0)
@@ -386,7 +371,7 @@ def test_centralized_asks_one_node_for_the_federations_steps(task_identity):
     )
     assert len(msgs) == 1 and msgs[0].metadata.dst_node_id == 10
     config = msgs[0].content["config"]
-    assert config[TRAIN_ON_UNION] is True and config[UNION_STEPS] == 21
+    assert msgs[0].metadata.message_type == "train.centralized" and config[UNION_STEPS] == 21
 
 
 def test_train_pooled_draws_from_every_dataset():

@@ -49,7 +49,7 @@ def test_spdp_rows_and_memory_grow_with_d():
     small, large = out["rows"]
     assert (small["d"], large["d"], small["rank"]) == (16, 64, 4)
     for r in out["rows"]:
-        assert _positive(r["spdp_ms"], r["isotropic_ms"], r["privatize_ms"], r["basis_ms"])
+        assert _positive(r["spdp_ms"], r["isotropic_ms"], r["basis_ms"])
     # The noise alone is d x d floats (16 KiB at d = 64): SP-DP draws two such blocks.
     assert large["spdp_peak_mb"] >= 2 * 64 * 64 * 4 / 2**20
     assert large["spdp_peak_mb"] > small["spdp_peak_mb"]

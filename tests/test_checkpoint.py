@@ -17,14 +17,14 @@ from flwr.app import Context, MessageType, RecordDict
 from flwr.serverapp.strategy import FedAdam
 from flwr.supercore.task_identity import TaskIdentity
 
-from clients import client_app
+from clients import client_app, spdp_mod
+from strategies.baselines import FedAdamSameDtypes
+from strategies.run import RunStrategy
 from tests.support import LocalGrid
 from umeda_flwr import server_app
 from umeda_flwr.checkpoint import (
-    PRIOR_RELEASES_KEY,
     Checkpoint,
     load_checkpoint,
-    offset_rounds,
     prior_releases,
     prior_releases_config,
     restore_strategy_state,
@@ -32,6 +32,7 @@ from umeda_flwr.checkpoint import (
     strategy_state,
 )
 from umeda_flwr.config import CHECKPOINT_FILE, ConfigError, UmedaConfig
+from umeda_flwr.messages import PRIOR_RELEASES
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
@@ -230,7 +231,7 @@ def test_prior_releases_count_train_replies_with_epsilon():
         {"round": 2, "clients": [{"phase": "train", "partition-id": 2, "epsilon": 2.0}]},
     ]
     assert prior_releases(rounds) == {0: 1, 2: 2}
-    assert prior_releases_config({0: 1, 2: 2}) == {PRIOR_RELEASES_KEY: [1, 0, 2]}
+    assert prior_releases_config({0: 1, 2: 2}) == {PRIOR_RELEASES: [1, 0, 2]}
     assert prior_releases_config({}) == {}
 
 
@@ -239,12 +240,12 @@ def test_client_starts_its_ledger_from_the_servers_release_count():
     config = run_config(**{"privacy.mechanism": "spdp", "privacy.test-seed": 1})
     grid = LocalGrid(config, 1, client_app.app)
     cfg = UmedaConfig.from_run_config(config)
-    ledger = client_app._ledger(
-        grid.contexts[1000], cfg, RecordDict({"c": _cfg_record({PRIOR_RELEASES_KEY: [3]})})["c"], 0
+    ledger = spdp_mod._ledger(
+        grid.contexts[1000], cfg, RecordDict({"c": _cfg_record({PRIOR_RELEASES: [3]})})["c"], 0
     )
     # Assert
     assert ledger.releases == 3
-    fresh = client_app._ledger(grid.contexts[1000], cfg, _cfg_record({}), 0)
+    fresh = spdp_mod._ledger(grid.contexts[1000], cfg, _cfg_record({}), 0)
     assert fresh.releases == 0
 
 
@@ -256,19 +257,19 @@ def _cfg_record(d):
 
 def test_fedadam_moments_survive_a_checkpoint():
     # Prepare
-    strategy = FedAdam()
+    strategy = FedAdamSameDtypes()
     strategy.m_t = {"w": np.ones(3, dtype=np.float32)}
     strategy.v_t = {"w": np.full(3, 2.0, dtype=np.float32)}
     # Execute
     state = strategy_state(strategy)
-    fresh = FedAdam()
+    fresh = FedAdamSameDtypes()
     restore_strategy_state(fresh, state)
     # Assert
     np.testing.assert_array_equal(fresh.m_t["w"], strategy.m_t["w"])
     np.testing.assert_array_equal(fresh.v_t["w"], strategy.v_t["w"])
 
 
-def test_offset_rounds_shifts_every_round_number():
+def test_run_strategy_offset_shifts_every_round_number():
     seen = []
 
     class Recorder(FedAdam):
@@ -276,10 +277,12 @@ def test_offset_rounds_shifts_every_round_number():
             seen.append(("ct", server_round))
             return []
 
-        def aggregate_evaluate(self, server_round, replies):
-            seen.append(("ae", server_round))
+        def configure_evaluate(self, server_round, arrays, config, grid):
+            seen.append(("ce", server_round))
+            return []
 
-    s = offset_rounds(Recorder(), 4)
+    s = RunStrategy(Recorder(), num_rounds=10, offset=4, evaluate_every=3)
     s.configure_train(1, None, None, None)
-    s.aggregate_evaluate(2, [])
-    assert seen == [("ct", 5), ("ae", 6)]
+    s.configure_evaluate(2, None, None, None)  # run round 6: the clients evaluate
+    s.configure_evaluate(3, None, None, None)  # run round 7: they do not
+    assert seen == [("ct", 5), ("ce", 6)]

@@ -9,6 +9,7 @@ from clients import client_app
 from tests.test_config import pyproject_run_config
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.synthetic import ACTIONS
+from umeda_flwr.messages import BUDGET_EXHAUSTED
 from umeda_flwr.nn.model import build_model, kernel_keys
 
 SMALL = {
@@ -63,7 +64,7 @@ def _context(run_config, partition_id=2):
 def test_reply_names_trained_keys_and_leaves_the_others_untouched():
     run_config = _run_config()
     msg, sent = _message(run_config, 1)
-    reply = client_app.train(msg, _context(run_config, partition_id=0))  # A-wifi
+    reply = client_app.app(msg, _context(run_config, partition_id=0))  # A-wifi
     state = reply.content["arrays"].to_torch_state_dict()
     trained = set(reply.content["trained"]["keys"])
     assert not any(k.startswith("tokenizers.lidar.") for k in trained)
@@ -76,8 +77,8 @@ def test_reply_names_trained_keys_and_leaves_the_others_untouched():
 def test_dp_update_is_clipped_noised_and_reproducible_with_a_test_seed(mechanism):
     run_config = _run_config(**{"privacy.mechanism": mechanism, "privacy.test-seed": 7})
     msg, sent = _message(run_config, 1)
-    a = client_app.train(msg, _context(run_config)).content
-    b = client_app.train(msg, _context(run_config)).content
+    a = client_app.app(msg, _context(run_config)).content
+    b = client_app.app(msg, _context(run_config)).content
     sa, sb = a["arrays"].to_torch_state_dict(), b["arrays"].to_torch_state_dict()
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     trained = set(a["trained"]["keys"])
@@ -96,8 +97,8 @@ def test_dp_update_is_clipped_noised_and_reproducible_with_a_test_seed(mechanism
 def test_without_a_test_seed_the_noise_differs():
     run_config = _run_config(**{"privacy.mechanism": "spdp"})
     msg, _ = _message(run_config, 1)
-    sa = client_app.train(msg, _context(run_config)).content["arrays"].to_torch_state_dict()
-    sb = client_app.train(msg, _context(run_config)).content["arrays"].to_torch_state_dict()
+    sa = client_app.app(msg, _context(run_config)).content["arrays"].to_torch_state_dict()
+    sb = client_app.app(msg, _context(run_config)).content["arrays"].to_torch_state_dict()
     key = kernel_keys(sa)[0]
     assert not torch.equal(sa[key], sb[key])
 
@@ -112,12 +113,12 @@ def test_a_client_whose_budget_is_spent_refuses_with_an_error_reply():
         }
     )
     context = _context(run_config)
-    first = client_app.train(_message(run_config, 1)[0], context)
+    first = client_app.app(_message(run_config, 1)[0], context)
     assert first.has_content()
     assert first.content["metrics"]["epsilon"] == pytest.approx(2.0, rel=0.02)
-    second = client_app.train(_message(run_config, 2)[0], context)
+    second = client_app.app(_message(run_config, 2)[0], context)
     assert second.has_error()
-    assert second.error.code == client_app.BUDGET_EXHAUSTED
+    assert second.error.code == BUDGET_EXHAUSTED
     assert "privacy budget spent" in second.error.reason
 
 
@@ -128,7 +129,7 @@ def test_missing_node_config_is_explained():
         run_id=1, node_id=5, node_config={}, state=RecordDict(), run_config=run_config
     )
     with pytest.raises(ValueError, match="partition-id"):
-        client_app.train(msg, context)
+        client_app.app(msg, context)
 
 
 def test_evaluate_reports_every_metric():

@@ -1,11 +1,16 @@
 """Run-config parsing: the pyproject defaults, overrides, and clear errors."""
 
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import pytest
 import tomllib
 
 from umeda_flwr.config import ConfigError, UmedaConfig, run_config_keys
+
+ROOT = Path(__file__).resolve().parents[1]
 
 PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
 
@@ -64,3 +69,37 @@ def test_rank_gate_needs_a_rank_within_the_head_width():
         UmedaConfig.from_run_config({"model.gate": "rank", "model.rank": 17})
     cfg = UmedaConfig.from_run_config({"model.gate": "rank", "model.rank": 4})
     assert cfg.model.rank == 4
+
+
+def test_config_is_a_leaf_and_the_math_imports_without_flower():
+    # config.py imports nothing of the project...
+    import ast
+
+    tree = ast.parse((ROOT / "umeda_flwr" / "config.py").read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module} | {
+        a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
+    }
+    assert not {m for m in imported if m.split(".")[0] in ("umeda_flwr", "strategies", "clients")}
+    # ...and the math, the model and the data load in a process where flwr cannot be imported.
+    code = textwrap.dedent(
+        """
+        import importlib.abc, sys
+
+        class NoFlower(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path, target=None):
+                if name == "flwr" or name.startswith("flwr."):
+                    raise ImportError("flwr is blocked: " + name)
+
+        sys.meta_path.insert(0, NoFlower())
+        import umeda_flwr.aggregation, umeda_flwr.config, umeda_flwr.data.federation
+        import umeda_flwr.data.sensors, umeda_flwr.data.synthetic, umeda_flwr.diffusion.diffgno
+        import umeda_flwr.evaluation, umeda_flwr.nn.model, umeda_flwr.privacy.spdp
+        import umeda_flwr.training
+        assert "flwr" not in sys.modules
+        print("ok")
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

@@ -372,7 +372,7 @@ def test_aggregate_single_client_and_identical_states() -> None:
     before = copy.deepcopy(agg.model.state_dict())
     assert torch.equal(agg.aggregate(state), state[0])
     assert torch.equal(agg.aggregate(state.expand(7, DIM).clone()), state[0])
-    assert agg.rounds == 2 and agg.last_losses == []
+    assert agg.rounds == 2
     for k, v in agg.model.state_dict().items():
         assert torch.equal(v, before[k])
 
@@ -397,7 +397,6 @@ def test_score_model_persists_across_rounds() -> None:
     agg.aggregate(s1)
     w1 = model.net[-1].weight.detach().clone()
     assert agg.model is model and not torch.equal(w0, w1)
-    assert len(agg.last_losses) == 5
     out2 = agg.aggregate(s2)
     assert not torch.equal(model.net[-1].weight, w1)
     # Same round-2 draws, but starting from fresh weights: a different consensus.
@@ -448,12 +447,12 @@ def test_aggregate_rejects_shapes_and_arguments() -> None:
         DiffGNOAggregator(DIM, num_samples=0)
 
 
-def test_aggregate_restores_torch_threads() -> None:
+def test_aggregate_leaves_torch_threads_alone() -> None:
     previous = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
         _, states = _states(8, seed=0)
-        DiffGNOAggregator(DIM, finetune_steps=1, num_threads=1).aggregate(states)
+        DiffGNOAggregator(DIM, finetune_steps=1).aggregate(states)
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(previous)

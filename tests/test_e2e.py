@@ -76,13 +76,13 @@ def test_flwr_run_default_umeda_with_spdp_writes_results(flwr_env, tmp_path):
     final = results["final"]
     assert final["mean_predictor_mpjpe_mm"] > 0 and final["num_partitions"] == 3
     assert results["config"]["strategy"] == "umeda"
-    assert "Starting UmedaStrategy strategy" in log
+    assert "Starting RunStrategy strategy" in log and "Strategy: UmedaStrategy" in log
     assert "[round 2/2]" in log and "epsilon" in log
 
 
 def test_flwr_run_with_a_users_strategy_class(flwr_env, tmp_path):
     log = _flwr_run(flwr_env, tmp_path, "user", "strategy='my_strategies:PlainFedAvg'", 2)
-    assert "Starting PlainFedAvg strategy" in log
+    assert "Strategy: PlainFedAvg" in log  # the run controls wrap the user's strategy
     results = json.loads((tmp_path / "user" / "results.json").read_text())
     assert len(results["rounds"]) == 3 and results["final"]["num_partitions"] == 2
 

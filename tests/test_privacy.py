@@ -21,6 +21,24 @@ from umeda_flwr.privacy.accounting import BudgetExhausted, ClientAccountant
 # ---------------------------------------------------------------- helpers
 
 
+_KERNEL = "layers.0.attn.value.weight"
+
+
+def _privatize(update, basis, *, clip, sigma_sig, kappa, generator):
+    """One kernel block through the client's privatize_update (mechanism spdp)."""
+    out = spdp.privatize_update(
+        {_KERNEL: update},
+        kernel_bases={_KERNEL: basis},
+        mechanism="spdp",
+        scope="all",
+        clip=clip,
+        sigma_sig=sigma_sig,
+        kappa=kappa,
+        generator=generator,
+    )
+    return out.delta[_KERNEL]
+
+
 def _orthonormal(d: int, r: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """A random orthonormal basis ``U`` (d x r) and its complement ``V`` (d x (d - r))."""
     g = torch.Generator().manual_seed(seed)
@@ -176,7 +194,7 @@ def test_privatize_never_builds_a_projector_nor_a_kron_matrix():
     basis = basis.float()
     update = _randn(d, n, seed=8)
     with _RecordSizes() as probe:
-        out = spdp.privatize(
+        out = _privatize(
             update, basis, clip=1.0, sigma_sig=0.1, kappa=4.0, generator=spdp.dp_generator(0)
         )
     assert out.shape == (d, n)
@@ -185,7 +203,7 @@ def test_privatize_never_builds_a_projector_nor_a_kron_matrix():
         basis @ basis.T
     assert control.largest == d * d
     # The paper's size runs as a matter of course.
-    square = spdp.privatize(
+    square = _privatize(
         _randn(256, 256, seed=9),
         spdp.signal_basis(_randn(256, 256, seed=10), 16),
         clip=1.0,
@@ -204,11 +222,11 @@ def test_privatize_clips_to_clip_when_above_and_keeps_when_below():
     basis = basis.float()
     big = 5.0 * _randn(16, 16, seed=12)
     kwargs = dict(sigma_sig=0.0, kappa=1.0, generator=spdp.dp_generator(0))
-    clipped = spdp.privatize(big, basis, clip=1.0, **kwargs)
+    clipped = _privatize(big, basis, clip=1.0, **kwargs)
     assert _norm([clipped]) == pytest.approx(1.0, rel=1e-6)
     torch.testing.assert_close(clipped, big / _norm([big]))  # same direction
     small = 1e-3 * big
-    assert torch.equal(spdp.privatize(small, basis, clip=1.0, **kwargs), small)
+    assert torch.equal(_privatize(small, basis, clip=1.0, **kwargs), small)
 
 
 def test_clip_jointly_scales_all_tensors_by_one_factor():
@@ -238,7 +256,7 @@ def test_mean_of_privatized_updates_is_the_clipped_update():
     g = spdp.dp_generator(18)
     outs = torch.stack(
         [
-            spdp.privatize(update, basis, clip=1.0, sigma_sig=0.05, kappa=2.0, generator=g)
+            _privatize(update, basis, clip=1.0, sigma_sig=0.05, kappa=2.0, generator=g)
             for _ in range(2000)
         ]
     )

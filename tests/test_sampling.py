@@ -14,14 +14,10 @@ from flwr.app import (
 from flwr.serverapp.strategy import FedAvg
 
 from clients import client_app
+from strategies.run import RunStrategy
 from tests.support import LocalGrid
-from umeda_flwr.sampling import (
-    PARTITION_RECORD,
-    PartitionOrderedGrid,
-    query_partitions,
-    with_evaluate_every,
-    with_seeded_sampling,
-)
+from umeda_flwr.messages import PARTITION_RECORD
+from umeda_flwr.sampling import PartitionOrderedGrid, query_partitions
 
 pytestmark = pytest.mark.usefixtures("task_identity")
 ARRAYS = ArrayRecord({"w": Array(np.zeros(2, dtype=np.float32))})
@@ -54,7 +50,8 @@ def _sampled(grid, strategy, rounds):
 
 
 def _strategy(seed):
-    return with_seeded_sampling(FedAvg(fraction_train=0.25, min_available_nodes=1), seed)
+    inner = FedAvg(fraction_train=0.25, min_available_nodes=1)
+    return RunStrategy(inner, num_rounds=10, seed=seed)
 
 
 def test_same_seed_trains_the_same_partitions_whatever_the_node_ids():
@@ -125,16 +122,21 @@ def test_client_reports_its_partition_or_says_what_is_missing():
 
 def test_clients_evaluate_every_k_rounds_and_in_the_last():
     grid = _grid(3, id_seed=0)
-    strategy = with_evaluate_every(FedAvg(min_available_nodes=1), every=3, last_round=7)
+    strategy = RunStrategy(FedAvg(min_available_nodes=1), num_rounds=7, evaluate_every=3)
     sent = [
         len(list(strategy.configure_evaluate(r, ARRAYS, ConfigRecord(), grid))) for r in range(1, 8)
     ]
     assert sent == [0, 0, 3, 0, 0, 3, 3]
+    # A round without evaluate messages aggregates nothing and says nothing.
+    assert strategy.aggregate_evaluate(1, []) is None
 
 
-def test_evaluate_every_one_leaves_the_strategy_alone():
-    strategy = FedAvg(min_available_nodes=1)
-    configure = strategy.configure_evaluate
-    assert with_evaluate_every(strategy, every=1, last_round=5).configure_evaluate == configure
-    with pytest.raises(ValueError, match="evaluate-every"):
-        with_evaluate_every(strategy, every=0, last_round=5)
+def test_evaluate_every_one_evaluates_every_round_and_zero_is_refused():
+    grid = _grid(3, id_seed=0)
+    strategy = RunStrategy(FedAvg(min_available_nodes=1), num_rounds=4)
+    sent = [
+        len(list(strategy.configure_evaluate(r, ARRAYS, ConfigRecord(), grid))) for r in range(1, 5)
+    ]
+    assert sent == [3, 3, 3, 3]
+    with pytest.raises(ValueError, match="evaluate_every"):
+        RunStrategy(FedAvg(), num_rounds=4, evaluate_every=0)

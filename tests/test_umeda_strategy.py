@@ -107,7 +107,7 @@ def test_diffgno_consensus_lands_near_the_centre_of_the_clients():
         clients.append(state)
     agg = DiffGNOAggregator(len(KERNELS) * rank * rank, width=64, finetune_steps=20, seed=0)
     # Execute
-    out, report = aggregate_kernels(
+    out = aggregate_kernels(
         {k: g[k] for k in KERNELS},
         [{k: c[k] for k in KERNELS} for c in clients],
         [1.0] * 12,
@@ -120,7 +120,6 @@ def test_diffgno_consensus_lands_near_the_centre_of_the_clients():
         err = np.linalg.norm(out[k] - g[k] - centre[k])
         spread = np.mean([np.linalg.norm(c[k] - g[k] - centre[k]) for c in clients])
         assert err < spread, (k, err, spread)
-    assert report.state_dim == len(KERNELS) * rank * rank
 
 
 def test_layers_never_mix():
@@ -140,7 +139,7 @@ def test_layers_never_mix():
         len(KERNELS) * rank * rank, width=64, finetune_steps=5, seed=0, consensus="denoise-mean"
     )
     # Execute
-    out, _ = aggregate_kernels(
+    out = aggregate_kernels(
         {k: g[k] for k in KERNELS}, clients, [1.0] * 6, aggregator=agg, rank=rank
     )
     # Assert
@@ -163,7 +162,7 @@ def test_residual_fedavg_adds_the_out_of_subspace_mean():
     clients = [{k: g[k] + (ortho if k == KERNELS[0] else 0) for k in KERNELS} for _ in range(3)]
     for residual, expected in (("drop", 0.0), ("fedavg", 1.0)):
         agg = DiffGNOAggregator(len(KERNELS) * rank * rank, width=32, finetune_steps=1, seed=0)
-        out, _ = aggregate_kernels(
+        out = aggregate_kernels(
             {k: g[k] for k in KERNELS},
             clients,
             [1.0] * 3,
@@ -215,7 +214,7 @@ def test_top_r_mean_is_the_weighted_mean_projected_by_an_explicit_svd():
     clients = _random_clients(g, 3, seed=4)
     w = np.asarray(weights) / sum(weights)
     # Execute
-    out, report = aggregate_kernels(
+    out = aggregate_kernels(
         {k: g[k] for k in KERNELS}, clients, weights, aggregator=None, rank=rank, eta_s=0.5
     )
     # Assert
@@ -224,14 +223,13 @@ def test_top_r_mean_is_the_weighted_mean_projected_by_an_explicit_svd():
         P, Q = U[:, :rank] @ U[:, :rank].T, Vt[:rank].T @ Vt[:rank]
         mean = sum(wi * (c[k] - g[k]) for wi, c in zip(w, clients, strict=True))
         np.testing.assert_allclose(out[k], g[k] + 0.5 * P @ mean @ Q, atol=1e-5)
-    assert report.clients == 3
 
 
 def test_top_r_mean_plus_the_residual_is_fedavg_on_the_kernels():
     g = _global()
     clients = _random_clients(g, 4, seed=5)
     weights = [3.0, 1.0, 1.0, 2.0]
-    out, _ = aggregate_kernels(
+    out = aggregate_kernels(
         {k: g[k] for k in KERNELS}, clients, weights, aggregator=None, rank=3, residual="fedavg"
     )
     fedavg = modality_aware_average(

@@ -22,20 +22,23 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from clients import client_app
+from strategies.run import RunStrategy
 from strategies.umeda import UmedaStrategy
 from strategies.validation import (
     ReplyRules,
     ReplyValidator,
     noise_norm_bound,
     rules_from_config,
-    with_validation,
 )
 from tests.support import reply_metadata
 from umeda_flwr.config import ConfigError, UmedaConfig
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
+from umeda_flwr.messages import DATA_UNUSABLE
 from umeda_flwr.nn.model import build_model, kernel_keys
+from umeda_flwr.privacy.accounting import run_calibration
 from umeda_flwr.privacy.spdp import dp_generator, privatize_update, signal_basis
 
+pytestmark = pytest.mark.usefixtures("task_identity")  # the mock train messages need a run
 KERNEL = "layers.0.attn.value.weight"
 
 
@@ -68,9 +71,22 @@ def _error_reply(node_id, reason="ClientAppException: boom"):
 
 
 def _validator(**rules):
-    v = ReplyValidator(ReplyRules(**rules))
-    v.set_reference(_global())
-    return v
+    return ReplyValidator(ReplyRules(**rules))
+
+
+def _sent(nodes):
+    """The round's train messages: the global arrays to each of ``nodes``."""
+    arrays = ArrayRecord({k: Array(np.ascontiguousarray(v)) for k, v in _global().items()})
+    return [
+        Message(RecordDict({"arrays": arrays}), dst_node_id=n, message_type=MessageType.TRAIN)
+        for n in nodes
+    ]
+
+
+def _filter(validator, server_round, replies):
+    """One round as the run's strategy drives it: the replying nodes were asked, then filter."""
+    validator.expect("train", _sent(sorted({m.metadata.src_node_id for m in replies})))
+    return validator.filter(server_round, "train", replies)
 
 
 def _bad(node_id, kind):
@@ -121,7 +137,7 @@ def test_each_rule_drops_its_reply_with_one_log_line_naming_the_node(kind, caplo
     replies = [_reply(1, partition=0), _bad(7, kind)]
     # Execute
     with caplog.at_level(logging.WARNING, logger="flwr"):
-        kept = validator.filter(3, "train", replies)
+        kept = _filter(validator, 3, replies)
     # Assert
     assert [m.metadata.src_node_id for m in kept] == [1]
     assert len(validator.drops) == 1
@@ -134,14 +150,13 @@ def test_each_rule_drops_its_reply_with_one_log_line_naming_the_node(kind, caplo
 def test_missing_reply_of_an_asked_node_is_logged_with_its_partition(caplog):
     validator = _validator()
     # Node 9 said it is partition 4 in an earlier round, then stops answering.
-    validator.filter(1, "train", [_reply(9, partition=4)])
+    _filter(validator, 1, [_reply(9, partition=4)])
     asked = []
     for node in (1, 9):
         meta = _metadata(0)
         meta.__dict__["_dst_node_id"] = node
         asked.append(Message(content=RecordDict(), metadata=meta))
     validator.expect("train", asked)
-    validator.set_reference(_global())
     with caplog.at_level(logging.WARNING, logger="flwr"):
         kept = validator.filter(2, "train", [_reply(1)])
     assert len(kept) == 1
@@ -154,7 +169,7 @@ def test_superlink_error_reply_for_a_dead_node_names_that_node_not_the_superlink
     # A node that goes offline is answered for by the SuperLink: the error reply's source is
     # node 1, and only `reply_to_message_id` says which message (and node) it is about.
     validator = _validator()
-    validator.filter(1, "train", [_reply(7, partition=2), _reply(8, partition=3)])
+    _filter(validator, 1, [_reply(7, partition=2), _reply(8, partition=3)])
     asked = []
     for node in (7, 8):
         meta = _metadata(0)
@@ -162,7 +177,6 @@ def test_superlink_error_reply_for_a_dead_node_names_that_node_not_the_superlink
         meta.__dict__["_message_id"] = f"to-{node}"
         asked.append(Message(content=RecordDict(), metadata=meta))
     validator.expect("train", asked)
-    validator.set_reference(_global())
     unavailable = _error_reply(1, reason="Node Unavailable")
     unavailable.metadata.__dict__["_reply_to_message_id"] = "to-8"
     kept = validator.filter(2, "train", [_reply(7, partition=2), unavailable])
@@ -177,7 +191,7 @@ def test_norm_clip_action_scales_the_update_onto_the_bound():
     validator = _validator(max_update_norm=2.0, norm_action="clip")
     g = _global()
     big = {k: v + 5.0 for k, v in g.items()}
-    kept = validator.filter(1, "train", [_reply(3, big)])
+    kept = _filter(validator, 1, [_reply(3, big)])
     assert len(kept) == 1 and validator.drops[0].action == "clipped"
     arrays = {k: v.numpy() for k, v in kept[0].content["arrays"].items()}
     norm = math.sqrt(sum(float(np.sum((arrays[k] - g[k]) ** 2, dtype=np.float64)) for k in g))
@@ -190,7 +204,7 @@ def test_relative_bound_catches_a_scaled_update_without_privacy():
     g = _global()
     scaled = {k: v + 1e6 * 0.01 for k, v in g.items()}
     # Execute
-    kept = validator.filter(1, "train", [_reply(1), _reply(2, scaled)])
+    kept = _filter(validator, 1, [_reply(1), _reply(2, scaled)])
     # Assert
     assert [m.metadata.src_node_id for m in kept] == [1]
     assert "x the global model's norm" in validator.drops[0].reason
@@ -199,7 +213,7 @@ def test_relative_bound_catches_a_scaled_update_without_privacy():
 def test_valid_replies_are_sorted_by_partition_then_node():
     validator = _validator()
     replies = [_reply(5, partition=2), _reply(9), _reply(1, partition=2), _reply(3, partition=0)]
-    kept = validator.filter(1, "train", replies)
+    kept = _filter(validator, 1, replies)
     assert [m.metadata.src_node_id for m in kept] == [3, 1, 5, 9]
 
 
@@ -207,14 +221,19 @@ def test_metrics_are_cut_to_the_keys_every_valid_reply_has():
     validator = _validator()
     a = _reply(1, metrics={"train-loss": 1.0, "num-examples": 10, "epsilon": 2.0})
     b = _reply(2, metrics={"train-loss": 3.0, "num-examples": 30})
-    kept = validator.filter(1, "train", [a, b])
+    kept = _filter(validator, 1, [a, b])
     assert all(set(m.content["metrics"]) == {"train-loss", "num-examples"} for m in kept)
 
 
 def _fedavg(**rules):
-    strategy = with_validation(FedAvg(), ReplyRules(**rules))
-    strategy.reply_validator.set_reference(_global())
-    return strategy
+    """FedAvg inside the run's wrapper strategy, with ``rules``."""
+    return RunStrategy(FedAvg(), num_rounds=10, rules=ReplyRules(**rules))
+
+
+def _aggregate(strategy, server_round, replies):
+    nodes = sorted({m.metadata.src_node_id for m in replies})
+    strategy.validator.expect("train", _sent(nodes))
+    return strategy.aggregate_train(server_round, replies)
 
 
 def test_wrapped_fedavg_averages_only_valid_replies_and_their_metrics():
@@ -224,17 +243,17 @@ def test_wrapped_fedavg_averages_only_valid_replies_and_their_metrics():
     bad_metrics = {"train-loss": 1000.0, "num-examples": 10}
     bad = [_reply(3, {k: v + 1e6 for k, v in _global().items()}, metrics=bad_metrics)]
     # Execute
-    arrays, metrics = strategy.aggregate_train(1, good + bad + [_error_reply(4)])
+    arrays, metrics = _aggregate(strategy, 1, good + bad + [_error_reply(4)])
     # Assert: the 1e6 reply's arrays and its loss of 1000 are not in the average.
     np.testing.assert_allclose(arrays["head.b"].numpy(), _global()["head.b"] + 2.0, rtol=1e-6)
     assert metrics["train-loss"] == pytest.approx(1.0)
-    assert type(strategy) is FedAvg  # the user's class is kept (Flower logs its name)
+    assert type(strategy.strategy) is FedAvg  # the user's strategy runs unchanged inside
 
 
 def test_too_few_valid_replies_keep_the_previous_model_and_say_so(caplog):
     strategy = _fedavg(min_valid_replies=2)
     with caplog.at_level(logging.WARNING, logger="flwr"):
-        result = strategy.aggregate_train(4, [_reply(1), _bad(2, "nan")])
+        result = _aggregate(strategy, 4, [_reply(1), _bad(2, "nan")])
     assert result == (None, None)
     assert any("keeping the previous global model" in r.getMessage() for r in caplog.records)
 
@@ -253,19 +272,13 @@ def test_evaluate_replies_with_non_finite_metrics_are_not_averaged():
     assert metrics["mpjpe_mm"] == 10.0
 
 
-def test_validating_twice_replaces_the_rules_instead_of_checking_twice():
-    strategy = _fedavg(min_valid_replies=1)
-    again = with_validation(strategy, ReplyRules(min_valid_replies=3))
-    assert again is strategy and strategy.reply_validator.rules.min_valid_replies == 3
-
-
 def test_umeda_strategy_validates_with_its_rules():
     keys = [KERNEL]
     agg = DiffGNOAggregator(4, width=16, finetune_steps=1, seed=0)
-    s = UmedaStrategy(kernel_keys=keys, rank=2, aggregator=agg, validation=ReplyRules())
-    s._global = _global()
-    s.reply_validator.set_reference(_global())
-    arrays, _ = s.aggregate_train(1, [_reply(1, shift=1.0), _bad(2, "nan"), _bad(3, "shape")])
+    umeda = UmedaStrategy(kernel_keys=keys, rank=2, aggregator=agg)
+    umeda._global = _global()
+    s = RunStrategy(umeda, num_rounds=10, rules=ReplyRules())
+    arrays, _ = _aggregate(s, 1, [_reply(1, shift=1.0), _bad(2, "nan"), _bad(3, "shape")])
     assert np.isfinite(arrays["head.b"].numpy()).all()
     np.testing.assert_allclose(arrays["head.b"].numpy(), _global()["head.b"] + 1.0, rtol=1e-6)
 
@@ -292,8 +305,8 @@ def test_adding_invalid_replies_never_changes_the_aggregate_of_valid_ones(
     mixed = valid + bad
     order.shuffle(mixed)
     # Execute
-    clean_arrays, clean_metrics = _fedavg(max_update_norm=1e3).aggregate_train(1, valid)
-    arrays, metrics = _fedavg(max_update_norm=1e3).aggregate_train(1, mixed)
+    clean_arrays, clean_metrics = _aggregate(_fedavg(max_update_norm=1e3), 1, valid)
+    arrays, metrics = _aggregate(_fedavg(max_update_norm=1e3), 1, mixed)
     # Assert: bit-identical (valid replies are aggregated in the same, sorted order).
     for key in clean_arrays:
         assert np.array_equal(arrays[key].numpy(), clean_arrays[key].numpy()), key
@@ -320,7 +333,7 @@ def test_noise_norm_bound_holds_an_honest_spdp_upload_and_not_a_scaled_one():
     delta = {k: torch.randn(v.shape, generator=gen) for k, v in floats.items()}
     bases = {k: signal_basis(state[k], 2) for k in kernel_keys(state)}
     p = cfg.privacy
-    sigma = cfg.privacy_calibration().sigma_sig
+    sigma = run_calibration(cfg).sigma_sig
     norms = []
     for seed in range(20):
         upload = privatize_update(
@@ -397,11 +410,11 @@ def test_client_with_unusable_data_replies_with_an_error(monkeypatch):
         run_config=run_config,
     )
     # Execute
-    reply = client_app.train(_client_message(cfg), context)
+    reply = client_app.app(_client_message(cfg), context)
     evaluated = client_app.evaluate_local(_client_message(cfg), context)
     # Assert
     for r in (reply, evaluated):
-        assert r.has_error() and r.error.code == client_app.DATA_UNUSABLE
+        assert r.has_error() and r.error.code == DATA_UNUSABLE
         assert "partition 1: cannot load its data: OSError: frame042.bin" in r.error.reason
 
 

@@ -18,22 +18,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from umeda_flwr.diffusion.diffgno import (
-    DiffGNOAggregator,
-    project,
-    reconstruct,
-    singular_bases,
-    torch_threads,
-)
+from umeda_flwr.config import RESIDUALS
+from umeda_flwr.diffusion.diffgno import DiffGNOAggregator, project, reconstruct, singular_bases
 
-RESIDUALS = ("drop", "fedavg")
-KERNEL_AGGREGATIONS = ("diffgno", "top-r-mean", "fedavg")
 SPECTRAL_AGGREGATIONS = ("diffgno", "top-r-mean")  # the ones that go through aggregate_kernels
 
 
@@ -113,16 +105,6 @@ def array_values(array: Any) -> np.ndarray:
     return array.numpy() if view is None else view
 
 
-@dataclass
-class KernelReport:
-    """What the kernel aggregation did this round (for the log and results)."""
-
-    clients: int
-    state_dim: int
-    consensus_norm: float
-    residual_norm: float
-
-
 def aggregate_kernels(
     global_kernels: Mapping[str, np.ndarray],
     client_kernels: Sequence[Mapping[str, np.ndarray]],
@@ -132,7 +114,7 @@ def aggregate_kernels(
     rank: int,
     eta_s: float = 1.0,
     residual: str = "drop",
-) -> tuple[dict[str, np.ndarray], KernelReport]:
+) -> dict[str, np.ndarray]:
     """New kernel blocks ``theta_M + eta_s * Delta M*`` from the clients' kernels.
 
     ``global_kernels`` maps each layer's kernel key to its ``d x d`` global value; every
@@ -145,43 +127,33 @@ def aggregate_kernels(
         raise ValueError(f"residual must be one of {RESIDUALS}, got {residual!r}")
     if not client_kernels:
         raise ValueError("no client kernels to aggregate")
-    # The server shares its cores with whatever else runs (Ray actors in a simulation);
-    # small linear algebra is many times faster on one thread than on oversubscribed ones.
-    with torch_threads(1 if aggregator is None else aggregator.num_threads):
-        keys = list(global_kernels)
-        w = torch.as_tensor(np.asarray(weights, dtype=np.float64))
-        w = (w / w.sum()).to(torch.float32)
-        bases, deltas, thetas = {}, {}, {}
-        for key in keys:
-            theta = thetas[key] = torch.tensor(np.asarray(global_kernels[key]), dtype=torch.float32)
-            bases[key] = singular_bases(theta, rank)
-            local = torch.from_numpy(
-                np.stack([np.asarray(c[key], dtype=np.float32) for c in client_kernels])
-            )
-            deltas[key] = local - theta
-        # One state per client: its per-layer coefficients side by side, (n, layers * r^2).
-        states = torch.cat([project(deltas[k], *bases[k]) for k in keys], dim=1)
-        if aggregator is None:
-            consensus = torch.mv(states.T, w)
-        else:
-            consensus = aggregator.aggregate(states)
-        out, residual_sq = {}, 0.0
-        for i, key in enumerate(keys):
-            theta_star = consensus[i * rank * rank : (i + 1) * rank * rank]
-            update = reconstruct(theta_star, *bases[key])
-            if residual == "fedavg":
-                # The projection is linear, so the mean of the out-of-subspace parts is the
-                # out-of-subspace part of the mean: one d x d product instead of one per client.
-                mean = torch.tensordot(w, deltas[key], dims=1)
-                outside = mean - reconstruct(project(mean, *bases[key]), *bases[key])
-                residual_sq += float(outside.pow(2).sum())
-                update = update + outside
-            dtype = np.asarray(global_kernels[key]).dtype
-            out[key] = (thetas[key] + eta_s * update).numpy().astype(dtype)
-        report = KernelReport(
-            clients=len(client_kernels),
-            state_dim=int(states.shape[1]),
-            consensus_norm=float(consensus.norm()),
-            residual_norm=residual_sq**0.5,
+    keys = list(global_kernels)
+    w = torch.as_tensor(np.asarray(weights, dtype=np.float64))
+    w = (w / w.sum()).to(torch.float32)
+    bases, deltas, thetas = {}, {}, {}
+    for key in keys:
+        theta = thetas[key] = torch.tensor(np.asarray(global_kernels[key]), dtype=torch.float32)
+        bases[key] = singular_bases(theta, rank)
+        local = torch.from_numpy(
+            np.stack([np.asarray(c[key], dtype=np.float32) for c in client_kernels])
         )
-        return out, report
+        deltas[key] = local - theta
+    # One state per client: its per-layer coefficients side by side, (n, layers * r^2).
+    states = torch.cat([project(deltas[k], *bases[k]) for k in keys], dim=1)
+    if aggregator is None:
+        consensus = torch.mv(states.T, w)
+    else:
+        consensus = aggregator.aggregate(states)
+    out = {}
+    for i, key in enumerate(keys):
+        theta_star = consensus[i * rank * rank : (i + 1) * rank * rank]
+        update = reconstruct(theta_star, *bases[key])
+        if residual == "fedavg":
+            # The projection is linear, so the mean of the out-of-subspace parts is the
+            # out-of-subspace part of the mean: one d x d product instead of one per client.
+            mean = torch.tensordot(w, deltas[key], dims=1)
+            outside = mean - reconstruct(project(mean, *bases[key]), *bases[key])
+            update = update + outside
+        dtype = np.asarray(global_kernels[key]).dtype
+        out[key] = (thetas[key] + eta_s * update).numpy().astype(dtype)
+    return out

@@ -2,18 +2,18 @@
 
 After round ``k`` the ServerApp writes ``<run folder>/checkpoint.pt`` (write to a temporary
 file, flush, rename, so a crash leaves the previous checkpoint intact): the global arrays,
-the strategy's server state (Diff-GNO's score model and Adam moments via
-:meth:`DiffGNOAggregator.state_dict`, FedOpt's moments, or whatever a strategy's own
-``state_dict()`` returns), the per-round results so far, how many privatized releases each
-client made, the run config and ``k``.
+the strategy's server state (whatever its ``state_dict()`` returns: Diff-GNO's score model
+and Adam moments for UmedaStrategy, the moments for FedAdam), the per-round results so far,
+how many privatized releases each client made, the run config and ``k``.
 
 ``resume = "<run folder>"`` continues that run in the same folder: the model, strategy state
 and results are restored and Flower's own ``Strategy.start`` runs the remaining
-``num-server-rounds - k`` rounds, with round numbers offset by ``k`` (:func:`offset_rounds`)
-so clients, seeds and logs see the true round. Clients start fresh in a resumed run (Flower
-gives every run a new ``context.state``), so the server sends each client's release count
-in the train config under :data:`PRIOR_RELEASES_KEY` and a client without a ledger starts
-its privacy accountant from it.
+``num-server-rounds - k`` rounds, with round numbers offset by ``k`` (the wrapper
+:class:`strategies.run.RunStrategy`) so clients, seeds and logs see the true round. Clients
+start fresh in a resumed run (Flower gives every run a new ``context.state``), so the server
+sends each client's release count in the train config under
+:data:`umeda_flwr.messages.PRIOR_RELEASES` and a client without a ledger starts its privacy
+accountant from it.
 """
 
 from __future__ import annotations
@@ -31,13 +31,11 @@ import torch
 from flwr.app import ArrayRecord, MetricRecord
 from flwr.common import log
 from flwr.serverapp.strategy import Strategy
-from flwr.serverapp.strategy.fedopt import FedOpt
 
 from umeda_flwr.config import CHECKPOINT_FILE, ConfigError, UmedaConfig
+from umeda_flwr.messages import PRIOR_RELEASES
 
 SCHEMA = 1
-# Train-config key: list of prior releases indexed by partition id (resumed runs only).
-PRIOR_RELEASES_KEY = "privacy-prior-releases"
 # Keys a resumed run may change; everything else must match the checkpoint's run config.
 RESUMABLE_CHANGES = ("num-server-rounds", "resume", "run-name", "output-dir")
 
@@ -48,7 +46,7 @@ class Checkpoint:
 
     server_round: int
     arrays: dict[str, torch.Tensor]
-    strategy_state: dict[str, Any] | None
+    strategy_state: Any | None
     rounds: list[dict[str, Any]]
     config: dict[str, Any]
     elapsed_s: float
@@ -152,30 +150,16 @@ def prior_releases_config(releases: Mapping[int, int]) -> dict[str, list[int]]:
     out = [0] * (max(releases) + 1)
     for pid, count in releases.items():
         out[pid] = count
-    return {PRIOR_RELEASES_KEY: out}
+    return {PRIOR_RELEASES: out}
 
 
-def strategy_state(strategy: Strategy) -> dict[str, Any] | None:
-    """The server-side state of ``strategy`` a resumed run needs, or None if it keeps none."""
-    from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
-
-    aggregator = getattr(strategy, "aggregator", None)
-    if isinstance(aggregator, DiffGNOAggregator):
-        return {"diffgno": aggregator.state_dict()}
+def strategy_state(strategy: Strategy) -> Any | None:
+    """The server-side state a resumed run needs: the strategy's ``state_dict()``, if any."""
     own = getattr(strategy, "state_dict", None)
-    if callable(own):
-        return {"custom": own()}
-    if isinstance(strategy, FedOpt):
-        return {
-            "fedopt": {
-                name: None if value is None else {k: torch.from_numpy(v) for k, v in value.items()}
-                for name, value in (("m_t", strategy.m_t), ("v_t", strategy.v_t))
-            }
-        }
-    return None
+    return own() if callable(own) else None
 
 
-def restore_strategy_state(strategy: Strategy, state: dict[str, Any] | None) -> None:
+def restore_strategy_state(strategy: Strategy, state: Any | None) -> None:
     """Load what :func:`strategy_state` returned into a freshly built ``strategy``."""
     if state is None:
         if type(strategy).__name__ not in ("FedAvg", "FedProx"):
@@ -186,30 +170,7 @@ def restore_strategy_state(strategy: Strategy, state: dict[str, Any] | None) -> 
                 type(strategy).__name__,
             )
         return
-    if "diffgno" in state:
-        strategy.aggregator.load_state_dict(state["diffgno"])  # type: ignore[attr-defined]
-    elif "custom" in state:
-        strategy.load_state_dict(state["custom"])  # type: ignore[attr-defined]
-    elif "fedopt" in state:
-        for name, value in state["fedopt"].items():
-            restored = None if value is None else {k: v.numpy() for k, v in value.items()}
-            setattr(strategy, name, restored)
-
-
-def offset_rounds(strategy: Strategy, offset: int) -> Strategy:
-    """Make ``strategy`` see round ``i + offset`` when Flower's loop runs round ``i``."""
-    if offset == 0:
-        return strategy
-    for name in ("configure_train", "configure_evaluate", "aggregate_train", "aggregate_evaluate"):
-        setattr(strategy, name, _shifted(getattr(strategy, name), offset))
-    return strategy
-
-
-def _shifted(method: Callable[..., Any], offset: int) -> Callable[..., Any]:
-    def shifted(server_round: int, *args: Any) -> Any:
-        return method(server_round + offset, *args)
-
-    return shifted
+    strategy.load_state_dict(state)  # type: ignore[attr-defined]
 
 
 class Checkpointer:
@@ -293,13 +254,11 @@ def _jsonable(obj: Any) -> Any:
 
 
 __all__ = [
-    "PRIOR_RELEASES_KEY",
     "Checkpoint",
     "Checkpointer",
     "check_resumable",
     "load_checkpoint",
     "log_resume",
-    "offset_rounds",
     "prior_releases",
     "prior_releases_config",
     "restore_strategy_state",

@@ -1,9 +1,13 @@
 """One frozen, validated view of Flower's run config.
 
-Flower hands apps a flat ``run_config`` whose keys are kebab-case and whose nested
-tables are flattened with dots (``model.d-model``). :meth:`UmedaConfig.from_run_config`
-parses it once into frozen dataclasses, so the rest of the code never sees strings,
-and rejects a bad or unknown key before round 1 with a message that names it.
+Flower hands apps a flat ``run_config`` whose keys are kebab-case and whose nested tables are
+flattened with dots (``model.d-model``). :meth:`UmedaConfig.from_run_config` parses it once
+into frozen dataclasses, so the rest of the code never sees strings, and rejects a bad or
+unknown key before round 1 with a message that names it.
+
+A leaf: it parses and validates, imports nothing else of the project and builds no objects
+(they are built where they are used, from these values); the modules that implement a key's
+choices import the tuple of choices from here.
 """
 
 from __future__ import annotations
@@ -17,14 +21,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from umeda_flwr.aggregation import KERNEL_AGGREGATIONS, RESIDUALS
-from umeda_flwr.diffusion.diffgno import CONSENSUS, DiffGNOAggregator
-from umeda_flwr.diffusion.sde import VESDE
-from umeda_flwr.nn.attention import ATTENTION_KINDS, GATE_MODES
-from umeda_flwr.privacy.accounting import CALIBRATIONS, Calibration, calibrate, planned_releases
-from umeda_flwr.privacy.spdp import MECHANISMS, SCOPES
-
+# The choices of the keys below; the modules that implement them import them from here.
 CLIENT_TYPES = ("A", "B", "C")
+#: SGLT's spectral gate (nn/attention.py) and the attention kinds it is compared with.
+GATE_MODES: tuple[str, ...] = ("soft", "hard", "rank", "none")
+ATTENTION_KINDS: tuple[str, ...] = ("sglt", "lat", "softmax")
+#: How UmedaStrategy updates the kernel blocks, and what it does with the residual.
+KERNEL_AGGREGATIONS = ("diffgno", "top-r-mean", "fedavg")
+RESIDUALS = ("drop", "fedavg")
+#: Consensus rules of Diff-GNO (DESIGN 3.9).
+CONSENSUS: tuple[str, ...] = ("sample", "mean-of-samples", "denoise-mean")
+#: The clients' DP mechanism, what it covers, and how its noise is calibrated.
+MECHANISMS = ("spdp", "isotropic", "none")
+SCOPES = ("all", "kernel")
+CALIBRATIONS = ("per-round", "total")
 
 FEATURE_REDRAW = ("fixed", "per-round")
 LR_SCHEDULES = ("cosine", "constant", "late-cosine")
@@ -35,7 +45,7 @@ LATE_DECAY_SHARE = 0.25
 # The Wi-Fi locator (nn.tokenizers.CsiLocator) learns at this multiple of ``lr``, by default
 # on the cosine schedule (``locator-lr-schedule``). Only the clients with Wi-Fi train it,
 # each in one room. Measured in the in-process harness (seed 0, test seed 5;
-# docs/architecture.md, rows h, j, l, m): 3x takes A-wifi from 80.2 to 75.3 cm; with
+# docs/model.md, rows h, j, l, m): 3x takes A-wifi from 80.2 to 75.3 cm; with
 # everything at a constant lr it ends at 80.6 cm, while the encoder learns posture and
 # action better at a constant lr than on the cosine schedule.
 WIFI_LOCATOR_LR_SCALE = 3.0
@@ -261,21 +271,6 @@ class DiffusionConfig:
     num_samples: int = 16
     denoise_t: float = 0.3
 
-    def aggregator(self, dim: int, seed: int) -> DiffGNOAggregator:
-        """A fresh Diff-GNO aggregator of ``dim``-dimensional states with these settings."""
-        return DiffGNOAggregator(
-            dim,
-            width=self.width,
-            finetune_steps=self.finetune_steps,
-            lr=self.lr,
-            consensus=self.consensus,
-            num_samples=self.num_samples,
-            denoise_t=self.denoise_t,
-            steps=self.steps,
-            sde=VESDE(self.sigma_min, self.sigma_max),
-            seed=seed,
-        )
-
     def __post_init__(self) -> None:
         _check(self.rank >= 1, "diffusion.rank", "must be >= 1")
         _check(self.sigma_min > 0.0, "diffusion.sigma-min", "must be > 0")
@@ -405,6 +400,8 @@ class UmedaConfig:
     dataset: str = "synthetic"
     mmfi_root: str = ""
     resume: str = ""
+    server_threads: int = 1
+    client_threads: int = 0
     data: DataConfig = field(default_factory=DataConfig)
     mmfi: MMFiConfig = field(default_factory=MMFiConfig)
     baseline: BaselineConfig = field(default_factory=BaselineConfig)
@@ -437,6 +434,8 @@ class UmedaConfig:
         _check(self.weight_decay >= 0.0, "weight-decay", "must be >= 0")
         _check(0.0 <= self.single_view <= 1.0, "single-view", "must be in [0, 1]")
         _check(self.seed >= 0, "seed", "must be >= 0")
+        _check(self.server_threads >= 0, "server-threads", "must be >= 0 (0 = torch's default)")
+        _check(self.client_threads >= 0, "client-threads", "must be >= 0 (0 = torch's default)")
         _check(bool(self.output_dir.strip()), "output-dir", "must not be empty")
         _check(
             "/" not in self.run_name and self.run_name not in (".", ".."),
@@ -507,19 +506,6 @@ class UmedaConfig:
     def samples_clients(self) -> bool:
         """Whether rounds train or evaluate only a sample of the nodes."""
         return self.fraction_train < 1.0 or 0.0 < self.fraction_evaluate < 1.0
-
-    def privacy_calibration(self) -> Calibration:
-        """The clients' noise calibration for this run (releases planned from the sampling)."""
-        p = self.privacy
-        return calibrate(
-            epsilon=p.epsilon,
-            delta=p.delta,
-            clip=p.clip,
-            calibration=p.calibration,
-            releases=planned_releases(
-                num_rounds=self.num_server_rounds, fraction_train=self.fraction_train
-            ),
-        )
 
     def check_resume(self) -> Path | None:
         """The checkpoint file ``resume`` names (None without ``resume``); server side only.

@@ -1,21 +1,19 @@
 """What a round costs, observed from outside any strategy.
 
 :class:`MeteredGrid` wraps Flower's Grid and counts the bytes of every message sent
-to and received from nodes; :func:`instrument` wraps a strategy's ``aggregate_*``
-methods to time aggregation and keep the per-client replies. Neither changes what
-the strategy does, so a user's own strategy is measured exactly like ours.
+to and received from nodes; :class:`RoundLog` keeps what the run's wrapper strategy
+(:class:`strategies.run.RunStrategy`) observes around the inner strategy's aggregation. Neither
+changes what the strategy does, so a user's own strategy is measured exactly like ours.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from flwr.app import Message, RecordDict
+from flwr.app import Message, MetricRecord, RecordDict
 from flwr.serverapp import Grid
-from flwr.serverapp.strategy import Strategy
 
 from umeda_flwr.grid import GridProxy
 
@@ -54,6 +52,23 @@ class RoundLog:
         vars(self).update(vars(RoundLog()))
         return out
 
+    def record_train(self, replies: Iterable[Message], metrics: MetricRecord | None) -> None:
+        """Keep the aggregated train metrics and every replying client's entry."""
+        self.train = dict(metrics or {})
+        self._record(replies, "train")
+
+    def record_evaluate(self, replies: Iterable[Message], metrics: MetricRecord | None) -> None:
+        """Keep the aggregated evaluate metrics (``fed_*``) and every client's entry."""
+        self.federated = {k: v for k, v in dict(metrics or {}).items() if k != "loss"}
+        self._record(replies, "evaluate")
+
+    def _record(self, replies: Iterable[Message], phase: str) -> None:
+        for m in replies:
+            if m.has_error():
+                self.failures.append(_failure(m))
+            elif m.has_content():
+                self.clients.append(_client_entry(m, phase))
+
 
 class MeteredGrid(GridProxy):
     """A Grid that counts bytes down (server to nodes) and up (replies) into a RoundLog."""
@@ -86,38 +101,6 @@ class MeteredGrid(GridProxy):
 
     def _count_up(self, replies: list[Message]) -> None:
         self._log.bytes_up += sum(content_bytes(m.content) for m in replies if m.has_content())
-
-
-def instrument(strategy: Strategy, log: RoundLog) -> Strategy:
-    """Time ``strategy.aggregate_train`` and record both aggregations' inputs and outputs."""
-    aggregate_train = strategy.aggregate_train
-    aggregate_evaluate = strategy.aggregate_evaluate
-
-    def timed_train(server_round: int, replies: Iterable[Message]) -> Any:
-        replies = list(replies)
-        start = time.perf_counter()
-        arrays, metrics = aggregate_train(server_round, replies)
-        log.aggregate_s += time.perf_counter() - start
-        log.train = dict(metrics or {})
-        log.failures += [_failure(m) for m in replies if m.has_error()]
-        for m in replies:
-            if m.has_content():
-                log.clients.append(_client_entry(m, "train"))
-        return arrays, metrics
-
-    def recorded_evaluate(server_round: int, replies: Iterable[Message]) -> Any:
-        replies = list(replies)
-        metrics = aggregate_evaluate(server_round, replies)
-        log.federated = {k: v for k, v in dict(metrics or {}).items() if k != "loss"}
-        log.failures += [_failure(m) for m in replies if m.has_error()]
-        for m in replies:
-            if m.has_content():
-                log.clients.append(_client_entry(m, "evaluate"))
-        return metrics
-
-    strategy.aggregate_train = timed_train  # type: ignore[method-assign]
-    strategy.aggregate_evaluate = recorded_evaluate  # type: ignore[method-assign]
-    return strategy
 
 
 def _client_entry(message: Message, phase: str) -> dict[str, Any]:

@@ -7,34 +7,26 @@ make the draw a function of the run config alone, for Flower's strategies and a 
 
 - :class:`PartitionOrderedGrid` lists node IDs in the order of the nodes' partition IDs,
   which :func:`query_partitions` asks every node for once, before round 1.
-- :func:`with_seeded_sampling` reseeds ``random`` from ``(seed, phase, server_round)``
-  just before each ``configure_train`` / ``configure_evaluate``. The draw of round ``t``
-  depends on nothing before it, so a resumed run samples as the uninterrupted one would.
+- the run's wrapper strategy (:class:`strategies.run.RunStrategy`) reseeds ``random`` from
+  :func:`sampling_seed` ``(seed, phase, server_round)`` just before each
+  ``configure_train`` / ``configure_evaluate``. The draw of round ``t`` depends on nothing
+  before it, so a resumed run samples as the uninterrupted one would.
 
 Flower's sampler takes no generator, so reseeding the module-level one is the only hook;
 nothing else in the ServerApp draws from it.
-
-:func:`with_evaluate_every` samples the rounds instead: the clients' evaluation of their own
-held-out splits runs every ``evaluate-every`` rounds and in the last one.
 """
 
 from __future__ import annotations
 
-import random
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from logging import INFO, WARNING
-from typing import Any
 
 from flwr.app import ConfigRecord, Message, MessageType, RecordDict
 from flwr.common import log
 from flwr.serverapp import Grid
-from flwr.serverapp.strategy import Strategy
 
 from umeda_flwr.grid import GridProxy
-
-# ConfigRecord of a node's reply to the partition query.
-PARTITION_RECORD = "partition"
-QUERY_GROUP = "partition-ids"
+from umeda_flwr.messages import PARTITION_RECORD, QUERY_GROUP
 
 
 def partition_query_reply(msg: Message, partition_id: int, num_partitions: int) -> Message:
@@ -92,41 +84,3 @@ class PartitionOrderedGrid(GridProxy):
 def sampling_seed(seed: int, phase: str, server_round: int) -> str:
     """The seed of ``random`` for one phase (``train``/``evaluate``) of one round."""
     return f"umeda-sampling/{seed}/{phase}/{server_round}"
-
-
-def with_seeded_sampling(strategy: Strategy, seed: int) -> Strategy:
-    """Reseed ``random`` before each ``configure_*`` of ``strategy``; returns it."""
-
-    def seeded(phase: str, method: Callable[..., Any]) -> Callable[..., Any]:
-        def configure(server_round: int, *args: Any) -> Any:
-            random.seed(sampling_seed(seed, phase, server_round))
-            return method(server_round, *args)
-
-        return configure
-
-    strategy.configure_train = seeded("train", strategy.configure_train)  # type: ignore[method-assign]
-    strategy.configure_evaluate = seeded("evaluate", strategy.configure_evaluate)  # type: ignore[method-assign]
-    return strategy
-
-
-def with_evaluate_every(strategy: Strategy, every: int, last_round: int) -> Strategy:
-    """Send evaluate messages only in rounds ``every, 2 every, ...`` and ``last_round``.
-
-    In the other rounds ``configure_evaluate`` returns no message, so Flower sends none and
-    the round records no ``fed_*`` metrics; the server's own evaluation on the global set
-    still runs every round. ``every = 1`` returns ``strategy`` unchanged. Round numbers are
-    the run's own (wrap before :func:`~umeda_flwr.checkpoint.offset_rounds`).
-    """
-    if every < 1:
-        raise ValueError(f"evaluate-every must be >= 1, got {every}")
-    if every == 1:
-        return strategy
-    configure = strategy.configure_evaluate
-
-    def configure_evaluate(server_round: int, *args: Any) -> Any:
-        if server_round % every and server_round != last_round:
-            return []
-        return configure(server_round, *args)
-
-    strategy.configure_evaluate = configure_evaluate  # type: ignore[method-assign]
-    return strategy

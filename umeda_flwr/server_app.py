@@ -3,22 +3,24 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from dataclasses import dataclass
 from logging import INFO, WARNING
+from pathlib import Path
 from typing import Any
 
 from flwr.app import ArrayRecord, ConfigRecord, Context, MetricRecord
 from flwr.common import log
 from flwr.serverapp import Grid, ServerApp
+from flwr.serverapp.strategy import Strategy
 
 from strategies import build_strategy
-from strategies.validation import Drop, rules_from_config, with_validation
+from strategies.run import RunStrategy
+from strategies.validation import rules_from_config
 from umeda_flwr.checkpoint import (
     Checkpointer,
     check_resumable,
     load_checkpoint,
     log_resume,
-    offset_rounds,
     prior_releases_config,
     restore_strategy_state,
 )
@@ -26,16 +28,13 @@ from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.federation import load_global, num_actions, training_labels
 from umeda_flwr.evaluation import Estimates, HeldOut, Report, reference_scores, score
 from umeda_flwr.evaluation import merge as merge_reports
-from umeda_flwr.metering import MeteredGrid, RoundLog, instrument
+from umeda_flwr.metering import MeteredGrid, RoundLog
 from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys
+from umeda_flwr.privacy.accounting import run_calibration
 from umeda_flwr.privacy.spdp import scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
-from umeda_flwr.sampling import (
-    PartitionOrderedGrid,
-    query_partitions,
-    with_evaluate_every,
-    with_seeded_sampling,
-)
+from umeda_flwr.sampling import PartitionOrderedGrid, query_partitions
+from umeda_flwr.threads import use_threads
 from umeda_flwr.training import predict, to_tensors
 
 app = ServerApp()
@@ -46,72 +45,103 @@ GLOBAL_METRICS = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
 def main(grid: Grid, context: Context) -> None:
     """Run ``num-server-rounds`` rounds of the configured strategy and save everything."""
     cfg = UmedaConfig.from_run_config(context.run_config)
-    resume_from = cfg.check_resume()
-    checkpoint = load_checkpoint(resume_from) if resume_from else None
-    if checkpoint is not None:
-        check_resumable(checkpoint, cfg)
+    use_threads(cfg.server_threads)
     strategy = build_strategy(cfg)
     model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
-    rules = rules_from_config(cfg, model.state_dict(), kernel_keys(model.state_dict()))
-    if checkpoint is None:
-        stem = time.strftime("%Y%m%d-%H%M%S-") + cfg.strategy.replace(":", "-").replace(".", "-")
-        run_dir = create_run_dir(cfg.output_dir, cfg.run_name, stem)
-    else:
-        run_dir = resume_from.parent.resolve()
-    recorder = RunRecorder(run_dir, cfg.to_run_config())
-    log(INFO, "UMEDA run folder: %s", recorder.run_dir)
+    run = RunStart.open(cfg, strategy, ArrayRecord(model.state_dict()))
     log_privacy(cfg)
+    round_log = RoundLog()
+    evaluator = GlobalEvaluator(cfg, run.recorder, round_log)
+    nodes_at_start = len(list(grid.get_node_ids()))
+    rules = rules_from_config(cfg, model.state_dict(), kernel_keys(model.state_dict()))
+    result = RunStrategy(
+        strategy,
+        num_rounds=cfg.num_server_rounds,
+        rules=rules,
+        seed=cfg.seed,
+        evaluate_every=cfg.evaluate_every,
+        offset=run.done,
+        round_log=round_log,
+    ).start(
+        grid=metered_grid(grid, cfg, round_log),
+        initial_arrays=run.initial,
+        num_rounds=cfg.num_server_rounds - run.done,
+        train_config=run.train_config,
+        evaluate_config=ConfigRecord(),
+        evaluate_fn=run.checkpointer(evaluator, strategy),
+    )
+    # Nodes that died during the run are offline now but still count as partitions.
+    num_partitions = max(nodes_at_start, len(list(grid.get_node_ids())))
+    references = evaluator.references(num_partitions)
+    final = final_results(cfg, run.recorder, references, num_partitions)
+    # A run in which no round aggregated anything still ends with a loadable model.
+    arrays = result.arrays if len(result.arrays) else run.initial
+    run.recorder.finish(final, arrays.to_torch_state_dict())
+    log_done(final, run.recorder.run_dir)
 
-    initial = ArrayRecord(model.state_dict())
-    train_config = ConfigRecord()
-    done = 0
-    if checkpoint is not None:
+
+@dataclass
+class RunStart:
+    """Where a run starts: a new folder, or the folder and checkpoint of a resumed run."""
+
+    cfg: UmedaConfig
+    recorder: RunRecorder
+    initial: ArrayRecord
+    train_config: ConfigRecord
+    done: int = 0
+
+    @classmethod
+    def open(cls, cfg: UmedaConfig, strategy: Strategy, initial: ArrayRecord) -> RunStart:
+        """A new run folder, or (``resume``) the checkpoint's state restored into ``strategy``."""
+        resume_from = cfg.check_resume()
+        if resume_from is None:
+            stem = time.strftime("%Y%m%d-%H%M%S-") + cfg.strategy.replace(":", "-")
+            run_dir = create_run_dir(cfg.output_dir, cfg.run_name, stem.replace(".", "-"))
+            recorder = RunRecorder(run_dir, cfg.to_run_config())
+            log(INFO, "UMEDA run folder: %s", recorder.run_dir)
+            return cls(cfg, recorder, initial, ConfigRecord())
+        checkpoint = load_checkpoint(resume_from)
+        check_resumable(checkpoint, cfg)
+        run_dir = resume_from.parent.resolve()
+        recorder = RunRecorder(run_dir, cfg.to_run_config())
+        log(INFO, "UMEDA run folder: %s", recorder.run_dir)
         log_resume(checkpoint, cfg, run_dir)
         restore_strategy_state(strategy, checkpoint.strategy_state)
         recorder.rounds = list(checkpoint.rounds)
         recorder.started -= checkpoint.elapsed_s
-        initial = ArrayRecord(checkpoint.arrays)
         train_config = ConfigRecord(prior_releases_config(checkpoint.releases))
-        done = checkpoint.server_round
-    round_log = RoundLog()
-    evaluator = GlobalEvaluator(cfg, recorder, round_log)
-    # Validation outermost: the round's metrics, client entries and aggregation time cover
-    # only the replies that were aggregated; every dropped one is listed in `failures`.
-    nodes_at_start = len(list(grid.get_node_ids()))
-    validated = with_validation(
-        instrument(strategy, round_log), rules, on_drop=_drop_recorder(round_log)
-    )
-    metered = MeteredGrid(grid, round_log)
+        initial = ArrayRecord(checkpoint.arrays)
+        return cls(cfg, recorder, initial, train_config, checkpoint.server_round)
+
+    def checkpointer(self, evaluator: GlobalEvaluator, strategy: Strategy) -> Checkpointer:
+        """The ``evaluate_fn``: evaluate the global model, then checkpoint the round."""
+        return Checkpointer(
+            evaluator,
+            run_dir=self.recorder.run_dir,
+            strategy=strategy,
+            rounds=lambda: self.recorder.rounds,
+            elapsed=self.recorder.elapsed,
+            config=self.cfg.to_run_config(),
+            offset=self.done,
+        )
+
+
+def metered_grid(grid: Grid, cfg: UmedaConfig, round_log: RoundLog) -> Grid:
+    """``grid`` counting bytes into ``round_log``; in partition order when rounds sample."""
+    metered: Grid = MeteredGrid(grid, round_log)
     if cfg.samples_clients():
         # Sampled rounds train a subset: make which one a function of the seed (sampling.py).
         metered = PartitionOrderedGrid(metered, query_partitions(grid))
-    scheduled = with_evaluate_every(
-        with_seeded_sampling(validated, cfg.seed), cfg.evaluate_every, cfg.num_server_rounds
-    )
-    result = offset_rounds(scheduled, done).start(
-        grid=metered,
-        initial_arrays=initial,
-        num_rounds=cfg.num_server_rounds - done,
-        train_config=train_config,
-        evaluate_config=ConfigRecord(),
-        evaluate_fn=Checkpointer(
-            evaluator,
-            run_dir=run_dir,
-            strategy=strategy,
-            rounds=lambda: recorder.rounds,
-            elapsed=recorder.elapsed,
-            config=cfg.to_run_config(),
-            offset=done,
-        ),
-    )
-    # Nodes that died during the run are offline now but still count as partitions.
-    num_partitions = max(nodes_at_start, len(list(grid.get_node_ids())))
+    return metered
+
+
+def final_results(
+    cfg: UmedaConfig, recorder: RunRecorder, references: Report, num_partitions: int
+) -> dict[str, Any]:
+    """The last round's scores, overall and per profile, with both references beside them."""
     last = recorder.rounds[-1]
-    # The last round's scores per profile, both references beside them (and overall).
-    report = merge_reports(
-        {"profiles": last.get("profiles", {})}, evaluator.references(num_partitions)
-    )
-    final = {
+    report = merge_reports({"profiles": last.get("profiles", {})}, references)
+    return {
         **{k: last[k] for k in GLOBAL_METRICS},
         **{k: v for k, v in last.items() if k.startswith("fed_")},
         **report["overall"],
@@ -120,9 +150,10 @@ def main(grid: Grid, context: Context) -> None:
         "num_partitions": num_partitions,
         "wall_s": recorder.elapsed(),
     }
-    # A run in which no round aggregated anything still ends with a loadable model.
-    arrays = result.arrays if len(result.arrays) else initial
-    recorder.finish(final, arrays.to_torch_state_dict())
+
+
+def log_done(final: dict[str, Any], run_dir: Path) -> None:
+    """The run's last line: the three tasks next to both references, and the folder."""
     log(
         INFO,
         "UMEDA done in %.1f s: MPJPE %.1f mm (mean predictor %.1f, per-scene mean %.1f), "
@@ -136,17 +167,8 @@ def main(grid: Grid, context: Context) -> None:
         final["mean_predictor_loc_rmse_cm"],
         final["scene_mean_predictor_loc_rmse_cm"],
         final["top1"],
-        recorder.run_dir,
+        run_dir,
     )
-
-
-def _drop_recorder(round_log: RoundLog) -> Callable[[Drop], None]:
-    """Put every dropped (or clipped) reply in the round's ``failures``."""
-
-    def record(drop: Drop) -> None:
-        round_log.failures.append(str(drop))
-
-    return record
 
 
 def log_privacy(cfg: UmedaConfig) -> None:
@@ -155,7 +177,7 @@ def log_privacy(cfg: UmedaConfig) -> None:
     if p.mechanism == "none":
         log(WARNING, "privacy.mechanism='none': client updates are uploaded without DP")
         return
-    calibration = cfg.privacy_calibration()
+    calibration = run_calibration(cfg)
     log(INFO, "Privacy (%s, scope %s): %s", p.mechanism, p.scope, calibration.summary())
     log(
         INFO,
@@ -244,4 +266,13 @@ def format_profiles(entry: dict[str, Any], num_rounds: int) -> str:
     )
 
 
-__all__ = ["GlobalEvaluator", "app", "format_profiles", "format_round", "main"]
+__all__ = [
+    "GlobalEvaluator",
+    "RunStart",
+    "app",
+    "final_results",
+    "format_profiles",
+    "format_round",
+    "main",
+    "metered_grid",
+]

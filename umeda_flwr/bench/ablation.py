@@ -1,4 +1,4 @@
-"""An in-process federation for the model ablations of docs/architecture.md.
+"""An in-process federation for the model ablations of docs/model.md.
 
 ``python -m umeda_flwr.bench.ablation [--rounds R] [--test-seed S] [key=value ...]`` trains
 the default 12-client federation with modality-aware FedAvg in one process: each round

@@ -24,6 +24,7 @@ import numpy as np
 from umeda_flwr.aggregation import aggregate_kernels
 from umeda_flwr.bench.timing import environment, interleaved, resolve_device
 from umeda_flwr.config import DiffusionConfig
+from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
 
 CLIENTS = (10, 40, 100)
 RANKS = (8, 16)
@@ -74,7 +75,7 @@ def time_aggregation(
     Sampling and building the participants' kernels is not timed.
     """
     fed = _Federation(d, layers, population, seed)
-    aggregator = DiffusionConfig().aggregator(layers * rank * rank, seed)
+    aggregator = DiffGNOAggregator.from_config(DiffusionConfig(), layers * rank * rank, seed=seed)
     pending: list[list[dict[str, np.ndarray]]] = []
 
     def prepare() -> None:
@@ -193,7 +194,6 @@ def run(
             "consensus": cfg.consensus,
             "steps": cfg.steps,
             "num_samples": cfg.num_samples,
-            "aggregator_threads": cfg.aggregator(1, 0).num_threads,
             "targets": {"aggregate_s_max_at_40_clients_rank_16": 0.25, "flat_in_population": True},
             **environment(resolve_device("cpu")),
         },

@@ -4,9 +4,8 @@ Per kernel size ``d`` (a ``d x d`` value projection) and rank ``r`` a unit of wo
 client's privatization of one kernel update through
 :func:`~umeda_flwr.privacy.spdp.privatize_update`, the path the client app runs, with
 mechanism ``"spdp"`` (clip + subspace noise ``Z_null + U U^T (Z_sig - Z_null)``) and
-``"isotropic"`` (clip + ``N(0, sigma^2 I)``), interleaved; and the bare
-:func:`~umeda_flwr.privacy.spdp.privatize`. The public basis ``U`` (an SVD of the global
-kernel, once per round per client) is timed separately as ``basis_ms``.
+``"isotropic"`` (clip + ``N(0, sigma^2 I)``), interleaved. The public basis ``U`` (an SVD of
+the global kernel, once per round per client) is timed separately as ``basis_ms``.
 """
 
 from __future__ import annotations
@@ -24,7 +23,7 @@ from umeda_flwr.bench.timing import (
     peak_memory_mb,
     resolve_device,
 )
-from umeda_flwr.privacy.spdp import privatize, privatize_update, signal_basis
+from umeda_flwr.privacy.spdp import privatize_update, signal_basis
 
 DIMS = (64, 256)
 RANK = 16
@@ -83,7 +82,6 @@ def run(
         variants = {
             "isotropic": mechanism("isotropic"),
             "spdp": mechanism("spdp"),
-            "privatize": lambda update=update, basis=basis, kw=kw: privatize(update, basis, **kw),
             "basis": lambda theta=theta: signal_basis(theta, rank),
         }
         t = interleaved(variants, repeats=repeats, warmup=warmup, device=dev, reference="isotropic")
@@ -92,7 +90,6 @@ def run(
             "rank": rank,
             "isotropic_ms": 1e3 * t["isotropic"]["median_s"],
             "spdp_ms": 1e3 * t["spdp"]["median_s"],
-            "privatize_ms": 1e3 * t["privatize"]["median_s"],
             "basis_ms": 1e3 * t["basis"]["median_s"],
             "spdp_over_isotropic": t["spdp"]["ratio"],
             "spdp_over_isotropic_range": [t["spdp"]["ratio_min"], t["spdp"]["ratio_max"]],

@@ -6,7 +6,7 @@ test), fits a small MLP (2 x 256, GELU, dropout 0.2, AdamW, 3000 steps of 64) fr
 of the mean-normalized CSI amplitude to the location, and prints its RMSE per scene and
 overall next to the per-scene mean predictor. The probe is independent of the project's
 model, so it tells whether the data or the model limits Wi-Fi localization
-(docs/architecture.md). ``--model`` fits the project's own model (default config,
+(docs/model.md). ``--model`` fits the project's own model (default config,
 centralized, batches of 32, lr 1e-3 as a client's optimizer sets it) on the same data
 instead, for ``--steps`` steps.
 """

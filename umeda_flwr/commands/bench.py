@@ -175,7 +175,6 @@ def bench_spdp(
             ("isotropic_ms", "isotropic_ms", ".3f"),
             ("spdp_ms", "spdp_ms", ".3f"),
             ("spdp_over_isotropic", "spdp/iso", ".2f"),
-            ("privatize_ms", "privatize_ms", ".3f"),
             ("basis_ms", "basis_ms", ".3f"),
             ("spdp_peak_mb", "spdp_MiB", ".2f"),
         ]
@@ -200,7 +199,12 @@ def bench_diffgno(
     layers: Annotated[int, typer.Option(min=1, help="SGLT layers (kernel blocks).")] = 2,
     repeats: RepeatsOption = 7,
     warmup: WarmupOption = 2,
-    threads: ThreadsOption = 0,
+    threads: Annotated[
+        int,
+        typer.Option(
+            min=0, help="Torch intra-op threads; 1 as the ServerApp (server-threads), 0: default."
+        ),
+    ] = 1,
     quiet: QuietOption = False,
 ) -> None:
     """One Diff-GNO aggregation (projection, fine-tune, sampling, reconstruction); CPU."""

@@ -17,14 +17,13 @@ and calls :meth:`DiffGNOAggregator.aggregate`.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from umeda_flwr.config import CONSENSUS, DiffusionConfig
 from umeda_flwr.diffusion.score import ScoreFn, ScoreMLP, adam, fit_score
 from umeda_flwr.diffusion.sde import VESDE
 
@@ -36,9 +35,6 @@ __all__ = [
     "reverse_sde_sample",
     "singular_bases",
 ]
-
-#: Consensus rules of :class:`DiffGNOAggregator` (DESIGN 3.9).
-CONSENSUS: tuple[str, ...] = ("sample", "mean-of-samples", "denoise-mean")
 
 # Relative RMS spread of the states below which they count as identical (n == 1 included): the
 # consensus is then their mean, returned without fitting (there is no distribution to learn,
@@ -313,12 +309,6 @@ class DiffGNOAggregator:
         The SDE (``VESDE(0.01, 50)`` if omitted).
     seed : int, optional
         Seed of the model init and of every round's draws.
-    num_threads : int or None, optional
-        Torch intra-op threads during :meth:`aggregate` (set for the call, then restored);
-        ``None`` leaves torch's setting alone. ``1`` by default: the work is small matrices
-        (<= 100 x 512 rows) that a second thread barely speeds up, and on a 2-core machine
-        shared with client processes OpenMP oversubscription made a 2-thread ``aggregate`` ~20x
-        slower (measured: 1.96 s vs 0.10 s, n=40, dim=512, load average ~4.5).
 
     restrict_to_span : bool, optional
         Project the consensus onto the span of the centred states (step 4); ``False`` returns
@@ -353,7 +343,6 @@ class DiffGNOAggregator:
         steps: int = 50,
         sde: VESDE | None = None,
         seed: int = 0,
-        num_threads: int | None = 1,
         restrict_to_span: bool = True,
     ) -> None:
         if dim < 1:
@@ -374,10 +363,6 @@ class DiffGNOAggregator:
             raise ValueError(f"DiffGNOAggregator needs 0 < denoise_t <= 1, got {denoise_t}.")
         if seed < 0:
             raise ValueError(f"DiffGNOAggregator needs seed >= 0, got seed={seed}.")
-        if num_threads is not None and num_threads < 1:
-            raise ValueError(
-                f"DiffGNOAggregator needs num_threads >= 1 or None, got {num_threads}."
-            )
         self.dim = dim
         self.width = width
         self.finetune_steps = finetune_steps
@@ -388,17 +373,30 @@ class DiffGNOAggregator:
         self.steps = steps
         self.sde = VESDE() if sde is None else sde
         self.seed = seed
-        self.num_threads = num_threads
         self.restrict_to_span = bool(restrict_to_span)
         self.t_end = 1e-3
         #: Number of :meth:`aggregate` calls so far (the round index of the next one).
         self.rounds = 0
-        #: DSM losses of the last round's fine-tuning (empty for a degenerate round).
-        self.last_losses: list[float] = []
         self.model = ScoreMLP(
             dim, width=width, sde=self.sde, generator=self._generator(_INIT_STREAM, 0)
         )
         self.optimizer = adam(self.model, lr)
+
+    @classmethod
+    def from_config(cls, cfg: DiffusionConfig, dim: int, *, seed: int) -> DiffGNOAggregator:
+        """A fresh aggregator of ``dim``-dimensional states with the run's ``diffusion.*``."""
+        return cls(
+            dim,
+            width=cfg.width,
+            finetune_steps=cfg.finetune_steps,
+            lr=cfg.lr,
+            consensus=cfg.consensus,
+            num_samples=cfg.num_samples,
+            denoise_t=cfg.denoise_t,
+            steps=cfg.steps,
+            sde=VESDE(cfg.sigma_min, cfg.sigma_max),
+            seed=seed,
+        )
 
     def __repr__(self) -> str:
         return (
@@ -443,8 +441,7 @@ class DiffGNOAggregator:
             raise ValueError(f"DiffGNOAggregator.aggregate got non-finite states in rows {rows}.")
         generator = self._generator(_ROUND_STREAM, self.rounds)
         self.rounds += 1
-        with torch_threads(self.num_threads):
-            return self._aggregate(states, generator)
+        return self._aggregate(states, generator)
 
     def _aggregate(self, states: Tensor, generator: torch.Generator) -> Tensor:
         x = states.detach().to("cpu", torch.float64)
@@ -453,11 +450,10 @@ class DiffGNOAggregator:
         scale = float(centred.square().mean().sqrt())
         magnitude = float(x.square().mean().sqrt())
         if scale <= _DEGENERATE_RTOL * magnitude:
-            self.last_losses = []
             return mean.to(states)
 
         z = (centred / scale).to(torch.float32)
-        self.last_losses = fit_score(
+        fit_score(
             self.model,
             self.sde,
             z,
@@ -541,17 +537,3 @@ def _project_to_row_space(v: Tensor, rows: Tensor) -> Tensor:
     tol = s[0] * max(rows.shape) * torch.finfo(rows.dtype).eps
     basis = vh[s > tol]
     return basis.mT @ (basis @ v)
-
-
-@contextmanager
-def torch_threads(num_threads: int | None) -> Iterator[None]:
-    """Run the block with ``num_threads`` torch threads (``None``: leave the setting alone)."""
-    if num_threads is None or num_threads == torch.get_num_threads():
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(num_threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)

@@ -18,15 +18,12 @@ of the small ``d_h x d_h`` Gram matrix ``M^T M``; see :func:`spectral_gate`.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-GATE_MODES: tuple[str, ...] = ("soft", "hard", "rank", "none")
-ATTENTION_KINDS: tuple[str, ...] = ("sglt", "lat", "softmax")
+from umeda_flwr.config import ATTENTION_KINDS, GATE_MODES
 
 #: Seed of the projection a fresh :class:`FavorFeatures` holds until :meth:`~FavorFeatures.redraw`.
 DEFAULT_FEATURE_SEED = 0
@@ -72,12 +69,11 @@ class _SoftSpectralGate(torch.autograd.Function):
     def forward(ctx, kv: Tensor, tau: float, beta: float) -> Tensor:
         wide = kv.to(_GATE_DTYPE)
         gram = wide.mT @ wide
-        with _small_matrix_threads(kv):
-            lam, vecs = torch.linalg.eigh(gram)
-            top = lam[..., -1:].clamp_min(_TOP_FLOOR)
-            ratio = (lam.clamp_min(0.0) / top).sqrt()
-            gate = torch.sigmoid((ratio - tau) / beta)
-            filt = ((vecs * gate.unsqueeze(-2)) @ vecs.mT).to(kv.dtype)
+        lam, vecs = torch.linalg.eigh(gram)
+        top = lam[..., -1:].clamp_min(_TOP_FLOOR)
+        ratio = (lam.clamp_min(0.0) / top).sqrt()
+        gate = torch.sigmoid((ratio - tau) / beta)
+        filt = ((vecs * gate.unsqueeze(-2)) @ vecs.mT).to(kv.dtype)
         ctx.save_for_backward(kv, filt, lam, vecs, top, gate, ratio)
         ctx.beta = beta
         return kv @ filt
@@ -87,26 +83,25 @@ class _SoftSpectralGate(torch.autograd.Function):
     def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
         kv, filt, lam, vecs, top, gate, ratio = ctx.saved_tensors
         grad_filt = (kv.mT @ grad).to(_GATE_DTYPE)
-        with _small_matrix_threads(kv):
-            slope = gate * (1.0 - gate) / ctx.beta  # dg/dr
-            # f_i = g(r_i), r_i = sqrt(lambda_i / lambda_max): partials in lambda_i, lambda_max.
-            d_lam = slope / (2.0 * top * ratio.clamp_min(_RATIO_FLOOR))
-            d_top = -slope * ratio / (2.0 * top)
+        slope = gate * (1.0 - gate) / ctx.beta  # dg/dr
+        # f_i = g(r_i), r_i = sqrt(lambda_i / lambda_max): partials in lambda_i, lambda_max.
+        d_lam = slope / (2.0 * top * ratio.clamp_min(_RATIO_FLOOR))
+        d_top = -slope * ratio / (2.0 * top)
 
-            rotated = vecs.mT @ grad_filt @ vecs
-            rotated = 0.5 * (rotated + rotated.mT)  # F is a function of symmetric A only
+        rotated = vecs.mT @ grad_filt @ vecs
+        rotated = 0.5 * (rotated + rotated.mT)  # F is a function of symmetric A only
 
-            gap = lam.unsqueeze(-1) - lam.unsqueeze(-2)
-            repeated = gap.abs() <= _REPEATED_RTOL * top.unsqueeze(-1)
-            quotient = (gate.unsqueeze(-1) - gate.unsqueeze(-2)) / torch.where(repeated, 1.0, gap)
-            limit = 0.5 * (d_lam.unsqueeze(-1) + d_lam.unsqueeze(-2))
-            inner = rotated * torch.where(repeated, limit, quotient)
+        gap = lam.unsqueeze(-1) - lam.unsqueeze(-2)
+        repeated = gap.abs() <= _REPEATED_RTOL * top.unsqueeze(-1)
+        quotient = (gate.unsqueeze(-1) - gate.unsqueeze(-2)) / torch.where(repeated, 1.0, gap)
+        limit = 0.5 * (d_lam.unsqueeze(-1) + d_lam.unsqueeze(-2))
+        inner = rotated * torch.where(repeated, limit, quotient)
 
-            coeff = (rotated.diagonal(dim1=-2, dim2=-1) * d_top).sum(-1, keepdim=True)
-            in_top = (lam[..., -1:] - lam <= _REPEATED_RTOL * top).to(lam.dtype)
-            inner = inner + torch.diag_embed(coeff * in_top / in_top.sum(-1, keepdim=True))
-            # dL/dA is symmetric, so A = kv^T kv contributes 2 kv dL/dA.
-            grad_gram2 = (vecs @ (2.0 * inner) @ vecs.mT).to(kv.dtype)
+        coeff = (rotated.diagonal(dim1=-2, dim2=-1) * d_top).sum(-1, keepdim=True)
+        in_top = (lam[..., -1:] - lam <= _REPEATED_RTOL * top).to(lam.dtype)
+        inner = inner + torch.diag_embed(coeff * in_top / in_top.sum(-1, keepdim=True))
+        # dL/dA is symmetric, so A = kv^T kv contributes 2 kv dL/dA.
+        grad_gram2 = (vecs @ (2.0 * inner) @ vecs.mT).to(kv.dtype)
         grad_kv = grad @ filt
         # Accumulate the second product into the first inside the GEMM (no extra pass).
         grad_kv.view(-1, *kv.shape[-2:]).baddbmm_(
@@ -115,32 +110,9 @@ class _SoftSpectralGate(torch.autograd.Function):
         return grad_kv, None, None
 
 
-@contextmanager
-def _small_matrix_threads(like: Tensor) -> Iterator[None]:
-    """Run the block on one CPU thread when ``like`` is a CPU tensor (else change nothing).
-
-    The gate's eigenproblems and the elementwise work on the ``d_h x d_h`` matrices are many
-    tiny problems: LAPACK's ``syevd`` on a 32 x 32 matrix gains nothing from a second
-    thread, and each call paid for a thread team, which on a busy 2-core machine meant
-    waiting for a descheduled thread. Measured (128 Gram matrices 32 x 32, float64, a 2-core
-    machine under load ~9-17): ``eigh`` 180-670 ms on 2 threads, 10-30 ms on one. The large
-    products with ``kv`` outside the block keep all threads. Same routines and precision.
-    """
-    previous = torch.get_num_threads()
-    if like.device.type != "cpu" or previous == 1:
-        yield
-        return
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
 def _projector(gram: Tensor, mode: str, tau: float, rank: int | None) -> Tensor:
     """Orthogonal projector onto the kept right singular directions (no gradient)."""
-    with _small_matrix_threads(gram):
-        lam, vecs = torch.linalg.eigh(gram)
+    lam, vecs = torch.linalg.eigh(gram)
     if mode == "hard":
         top = lam[..., -1:].clamp_min(_TOP_FLOOR)
         keep = (lam.clamp_min(0.0) / top).sqrt() > tau

@@ -86,7 +86,7 @@ class CsiLocator(nn.Module):
     the position and drops the noise. The output is in units of the model's location unit,
     in the Wi-Fi link's frame (``UmedaModel`` places it).
 
-    Measured (docs/architecture.md): on Wi-Fi-only data of the four rooms, centralized,
+    Measured (docs/model.md): on Wi-Fi-only data of the four rooms, centralized,
     the encoder's pooled features reach 0.79x the per-scene mean predictor's RMSE in 1200
     steps, this locator 0.66x.
     """

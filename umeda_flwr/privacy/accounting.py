@@ -35,7 +35,7 @@ from flwr.serverapp import (
 from scipy.optimize import brentq
 from scipy.special import log_ndtr
 
-CALIBRATIONS = ("per-round", "total")
+from umeda_flwr.config import CALIBRATIONS, UmedaConfig
 
 _MAX_BRACKET_STEPS = 200
 _TOTAL_RTOL = 1e-6
@@ -348,6 +348,20 @@ def calibrate(
         sigma_sig=sigma_sig,
         noise_multiplier=noise_multiplier,
         paper_sigma=classic_gaussian_sigma(epsilon=epsilon, delta=delta, sensitivity=clip),
+    )
+
+
+def run_calibration(cfg: UmedaConfig) -> Calibration:
+    """The clients' noise calibration for a run (releases planned from its sampling)."""
+    p = cfg.privacy
+    return calibrate(
+        epsilon=p.epsilon,
+        delta=p.delta,
+        clip=p.clip,
+        calibration=p.calibration,
+        releases=planned_releases(
+            num_rounds=cfg.num_server_rounds, fraction_train=cfg.fraction_train
+        ),
     )
 
 

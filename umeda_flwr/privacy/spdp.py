@@ -47,8 +47,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-MECHANISMS = ("spdp", "isotropic", "none")
-SCOPES = ("all", "kernel")
+from umeda_flwr.config import MECHANISMS, SCOPES
 
 _ORTHONORMAL_TOL = 1e-4
 
@@ -158,47 +157,6 @@ def subspace_noise(
     z_sig = _gaussian((rows, cols), sigma_sig, generator, basis.dtype, basis.device)
     z_null = _gaussian((rows, cols), kappa * sigma_sig, generator, basis.dtype, basis.device)
     return z_null + basis @ (basis.mT @ (z_sig - z_null))
-
-
-def privatize(
-    update: Tensor,
-    basis: Tensor,
-    *,
-    clip: float,
-    sigma_sig: float,
-    kappa: float,
-    generator: torch.Generator,
-) -> Tensor:
-    """Clip one kernel update to L2 norm ``clip`` and add SP-DP noise (Eqs. clip_vec, spdp_vec).
-
-    Parameters
-    ----------
-    update : Tensor
-        ``Delta M``, ``d x n``.
-    basis : Tensor
-        ``U``, ``d x r`` orthonormal (see :func:`signal_basis`).
-    clip : float
-        ``C > 0``; ``vec(update)`` is scaled by ``min(1, C / ||vec(update)||_2)``.
-    sigma_sig, kappa : float
-        See :func:`subspace_noise`.
-    generator : torch.Generator
-        Source of every draw.
-
-    Returns
-    -------
-    Tensor
-        The privatized update, same shape and dtype as ``update``.
-
-    """
-    clipped, _ = clip_jointly({"update": update}, clip)
-    noise = subspace_noise(
-        update.shape,
-        basis.to(device=update.device, dtype=_work_dtype(update.dtype)),
-        sigma_sig=sigma_sig,
-        kappa=kappa,
-        generator=generator,
-    )
-    return (clipped["update"] + noise).to(update.dtype)
 
 
 def clip_jointly(tensors: Mapping[str, Tensor], clip: float) -> tuple[dict[str, Tensor], float]:

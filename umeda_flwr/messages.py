@@ -1,0 +1,39 @@
+"""The names the ServerApp's strategies and the ClientApp agree on, in one place.
+
+A message's type routes it to a ClientApp function (``train``, ``train.scaffold``, ...); its
+records and config keys carry the payload; an error reply's code says why a client refused.
+Both sides import these names, so neither imports the other.
+"""
+
+from __future__ import annotations
+
+# Routed actions: a message of type "<train|evaluate>.<action>" reaches the ClientApp
+# function registered with that action (flwr's `@app.train("<action>")`).
+SCAFFOLD = "scaffold"
+LOCAL = "local"
+CENTRALIZED = "centralized"
+
+# Records of a train reply beside Flower's "arrays" and "metrics": the keys the client
+# trained (with its partition id and sensor profile), and SCAFFOLD's control variates.
+TRAINED_RECORD = "trained"
+CLIENT_RECORD = "client"
+SCAFFOLD_C = "scaffold-c"
+SCAFFOLD_DELTA_C = "scaffold-delta-c"
+
+# Train config keys the server sends.
+SERVER_ROUND = "server-round"
+PROXIMAL_MU = "proximal-mu"
+UNION_STEPS = "union-steps"
+# Each partition's releases recorded before a resume (list indexed by partition id).
+PRIOR_RELEASES = "privacy-prior-releases"
+
+# Metric prefix of a local model's scores on the global held-out set.
+GLOBAL_PREFIX = "global-"
+
+# The partition query (umeda_flwr/sampling.py): its message group and the reply's record.
+QUERY_GROUP = "partition-ids"
+PARTITION_RECORD = "partition"
+
+# Error codes of a refused reply.
+BUDGET_EXHAUSTED = 9001
+DATA_UNUSABLE = 9002
