@@ -24,6 +24,9 @@ from umeda_flwr.nn.model import ModelOutput, SensorBatch, UmedaModel
 # cross-entropy dominates the shared encoder and overfits, and posture is never learned.
 RELATIVE_POSE_WEIGHT = 100.0
 ACTION_LOSS_WEIGHT = 1.0
+# The action head fits a client's few subjects (train top-1 far above test): smoothing the
+# targets by this much helped every profile a little in the harness (docs/model.md, row t).
+ACTION_LABEL_SMOOTHING = 0.1
 
 
 @dataclass
@@ -82,7 +85,7 @@ def task_loss(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) 
         miss = ((out.wifi_location - location) ** 2).sum(-1)
         location_loss = location_loss + (miss * out.wifi_rows).sum() / len(location)
     relative_loss = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
-    action_loss = F.cross_entropy(out.action_logits, action)
+    action_loss = F.cross_entropy(out.action_logits, action, label_smoothing=ACTION_LABEL_SMOOTHING)
     return (
         location_loss
         + RELATIVE_POSE_WEIGHT * relative_loss.sum(-1).mean()
