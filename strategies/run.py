@@ -109,7 +109,7 @@ class RunStrategy(Strategy):
             self.evaluate_every,
         )
         log(INFO, "\t│\t├── Sampling seed: %d", self.seed)
-        log(INFO, "\t│\t└── Reply validation: %s", self.validator.rules)
+        log(INFO, "\t│\t└── Reply validation: %s", self.validator.rules.describe())
         self.strategy.summary()
 
     def configure_train(

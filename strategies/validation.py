@@ -89,6 +89,18 @@ class ReplyRules:
         if self.norm_action not in NORM_ACTIONS:
             raise ValueError(f"norm_action must be one of {NORM_ACTIONS}, got {self.norm_action!r}")
 
+    def describe(self) -> str:
+        """The rules in one line, for the run's summary."""
+        parts = [f"at least {self.min_valid_replies} valid train replies"]
+        if self.max_update_norm is not None:
+            keys = "every key" if self.covered_keys is None else f"{len(self.covered_keys)} keys"
+            parts.append(f"update norm <= {self.max_update_norm:.4g} on {keys} ({self.bound_name})")
+        if self.max_relative_update:
+            parts.append(f"other keys <= {self.max_relative_update:g} x the global norm")
+        if len(parts) > 1:
+            parts.append(f"{self.norm_action} beyond a bound")
+        return "; ".join(parts)
+
 
 def noise_norm_bound(
     clip: float, noise_std: Mapping[str, float], sizes: Mapping[str, int], tail: float = NOISE_TAIL

@@ -20,7 +20,7 @@ from flwr.app import Context, Error, Message, Metadata, RecordDict
 from flwr.serverapp import Grid
 
 # The same process helpers `umeda experiment` uses to stop the SuperLinks it starts.
-from umeda_flwr.experiment import free_port, pids_mentioning, stop_processes_mentioning
+from umeda_flwr.deploy.processes import free_port, pids_mentioning, stop_processes_mentioning
 
 __all__ = [
     "BIN",

@@ -14,6 +14,7 @@ from scipy.io import loadmat, savemat
 
 from umeda_flwr.config import ConfigError, UmedaConfig
 from umeda_flwr.data import federation, mmfi
+from umeda_flwr.data.mmfi import federation as mmfi_federation
 from umeda_flwr.data.synthetic import SensorSpec
 
 # The toolbox's random split, seed 0: validation subjects of the first two permutations
@@ -356,7 +357,7 @@ def test_subject_clients_follow_the_split_and_the_simulator_types(tree):
 def test_client_test_split_is_later_in_time(tree):
     cfg = _cfg(tree, **{"mmfi.modalities": "lidar"})
     profile, items = mmfi.client_items(0, 1, cfg)
-    train, test = mmfi._temporal_split(items, cfg.data.test_fraction)
+    train, test = mmfi_federation._temporal_split(items, cfg.data.test_fraction)
     for seq in {s for s, _ in items}:
         last_train = max(i for s, i in train if s == seq)
         assert all(i > last_train for s, i in test if s == seq)
@@ -407,7 +408,7 @@ def test_profiles_keep_to_the_configured_modalities(tree):
 
 
 def test_a_client_reads_only_its_own_frames(tree, monkeypatch):
-    mmfi._federation.cache_clear()
+    mmfi_federation._federation.cache_clear()
     seen = []
     decode = mmfi.MMFiReader._decode
 
@@ -420,5 +421,5 @@ def test_a_client_reads_only_its_own_frames(tree, monkeypatch):
     assert client.profile.subject_names == ("S11",)
     assert seen and all("/S11/" in str(p) for p in seen)
     assert all(p.parent.name in ("lidar", "mmwave") for p in seen)
-    reader = mmfi._fed(_cfg(tree)).reader
+    reader = mmfi_federation._fed(_cfg(tree)).reader
     assert len(reader._gt_cache) <= reader._cache_size

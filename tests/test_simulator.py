@@ -14,7 +14,6 @@ from umeda_flwr.data.sensors import (
     SPEED_OF_LIGHT,
     SUBCARRIER_INDEX,
     SUBCARRIER_SPACING_HZ,
-    _static_channel,
     body_capsules,
     channel_response,
     render_depth,
@@ -22,6 +21,7 @@ from umeda_flwr.data.sensors import (
     render_mmwave,
     render_wifi_csi,
 )
+from umeda_flwr.data.sensors.wifi import _static_channel
 from umeda_flwr.data.synthetic import (
     ACTIONS,
     JOINT_NAMES,

@@ -18,6 +18,7 @@ from typing import Any
 
 import tomli_w
 import torch
+from flwr.common.config import unflatten_dict
 
 from umeda_flwr.evaluation import SCORES
 
@@ -65,7 +66,7 @@ class RunRecorder:
         self.final: dict[str, Any] = {}
         self.started = time.perf_counter()
         with open(run_dir / "config.toml", "wb") as f:
-            tomli_w.dump(_nest(self.config), f)
+            tomli_w.dump(unflatten_dict(self.config), f)
 
     def elapsed(self) -> float:
         """Seconds since the run started."""
@@ -184,18 +185,6 @@ def plot_curves(
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def _nest(flat: Mapping[str, Any]) -> dict[str, Any]:
-    """``{"model.gate": v}`` to ``{"model": {"gate": v}}``, as in pyproject's run config."""
-    nested: dict[str, Any] = {}
-    for key, value in flat.items():
-        *tables, leaf = key.split(".")
-        node = nested
-        for table in tables:
-            node = node.setdefault(table, {})
-        node[leaf] = value
-    return nested
 
 
 def _finite(value: Any) -> bool:

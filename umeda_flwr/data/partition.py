@@ -93,25 +93,42 @@ def action_partition(num_partitions: int, cfg: DataConfig, seed: int) -> list[np
 
 @lru_cache(maxsize=8)
 def _action_partition(num_partitions: int, cfg: DataConfig, seed: int) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng([seed, _POOL_STREAM])
+    pool = rng.integers(0, len(ACTIONS), size=num_partitions * cfg.samples_per_client)
+    rows = dirichlet_rows(
+        pool,
+        num_partitions,
+        alpha=cfg.dirichlet_alpha,
+        min_size=max(2, cfg.samples_per_client // 4),
+        seed=seed,
+    )
+    return tuple(pool[r].astype(np.int64) for r in rows)
+
+
+def dirichlet_rows(
+    labels: np.ndarray, parts: int, *, alpha: float, min_size: int, seed: int
+) -> list[np.ndarray]:
+    """Rows of ``labels`` in each of ``parts`` partitions, a Dirichlet(``alpha``) label skew.
+
+    flwr_datasets' ``DirichletPartitioner`` (self-balancing, at least ``min_size`` rows
+    each), in the order it lists each partition's rows; the simulator and MM-Fi both use it.
+    """
     # Imported here: `datasets` is slow to import and only partitioning needs it.
     from datasets import Dataset
     from flwr_datasets.partitioner import DirichletPartitioner
 
-    rng = np.random.default_rng([seed, _POOL_STREAM])
-    pool = rng.integers(0, len(ACTIONS), size=num_partitions * cfg.samples_per_client)
     partitioner = DirichletPartitioner(
-        num_partitions=num_partitions,
+        num_partitions=parts,
         partition_by="action",
-        alpha=cfg.dirichlet_alpha,
-        min_partition_size=max(2, cfg.samples_per_client // 4),
+        alpha=alpha,
+        min_partition_size=min_size,
         self_balancing=True,
         seed=seed,
     )
-    partitioner.dataset = Dataset.from_dict({"action": pool.astype(np.int64)})
-    return tuple(
-        np.asarray(partitioner.load_partition(pid)["action"], dtype=np.int64)
-        for pid in range(num_partitions)
+    partitioner.dataset = Dataset.from_dict(
+        {"action": np.asarray(labels, dtype=np.int64), "row": np.arange(len(labels))}
     )
+    return [np.asarray(partitioner.load_partition(k)["row"], dtype=np.int64) for k in range(parts)]
 
 
 def load_client_data(

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from umeda_flwr.deploy import certs, flower_config
-from umeda_flwr.deploy.processes import ProcessRecord, start, stop
+from umeda_flwr.deploy.processes import ProcessRecord, free_port, start, stop
 
 STATE_FILE = "deployment.json"
 DEFAULT_CONNECTION = "umeda-local"
@@ -143,13 +143,6 @@ class Deployment:
         self.processes.append(record)
         self.save()
         return record, proc
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        return s.getsockname()[1]
 
 
 def start_local(

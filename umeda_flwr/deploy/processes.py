@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import time
 from collections.abc import Iterable, Sequence
@@ -226,3 +227,45 @@ def _read_stat(pid: int) -> tuple[int, int, str] | None:
     # The command name may contain spaces and parentheses; the fields follow the last ')'.
     fields = text[text.rfind(")") + 2 :].split()
     return int(fields[1]), int(fields[19]), fields[0]
+
+
+# ---------------------------------------------------------------- ports and leftovers
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def pids_mentioning(needle: str) -> list[int]:
+    """Pids of this user's processes whose command line or environment contains ``needle``."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit() or int(proc.name) == os.getpid():
+            continue
+        try:
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            environ = (proc / "environ").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if needle in cmdline or needle in environ:
+            pids.append(int(proc.name))
+    return pids
+
+
+def stop_processes_mentioning(needle: str, timeout: float = 10.0) -> None:
+    """SIGTERM, then SIGKILL, every process that mentions ``needle``; wait until gone."""
+    if len(needle.strip()) < 8:  # an empty needle would match every process
+        raise ValueError(f"refusing to stop processes by the short needle {needle!r}")
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        pids = pids_mentioning(needle)
+        for pid in pids:
+            try:
+                os.kill(pid, sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + timeout
+        while pids and time.monotonic() < deadline and pids_mentioning(needle):
+            time.sleep(0.2)

@@ -1,34 +1,6 @@
-"""MM-Fi: read the released dataset layout, write the simulator's data in it, federate it.
+"""MM-Fi's released layout: conventions, splits, the lazy reader and the tree inspection.
 
-Layout (MM-Fi's release and its official toolbox, ``mmfi_lib/mmfi.py``)::
-
-    ROOT/E01/S01/A01/{lidar,mmwave,wifi-csi,depth,rgb,infra1,infra2}/frame001.ext
-    ROOT/E01/S01/A01/ground_truth.npy          # (297, 17, 3) joint positions, metres
-
-- ``lidar/frameNNN.bin``: raw float64, reshaped ``(-1, 3)``; ``mmwave/frameNNN.bin``: raw
-  float64 ``(-1, 5)`` (x, y, z, doppler, intensity); ``wifi-csi/frameNNN.mat``: key
-  ``CSIamp`` ``(3, 114, 10)`` (antennas x subcarriers x packets); ``depth/frameNNN.png``:
-  16-bit, millimetres; ``rgb|infra1|infra2/frameNNN.npy``: ``(17, 2)`` keypoints.
-- Subjects belong to scenes by number: S01-S10 in E01, S11-S20 in E02, S21-S30 in E03,
-  S31-S40 in E04. A sequence (one subject doing one action) has 297 frames.
-- Protocols select actions: protocol1 the 14 daily ones, protocol2 the 13 rehabilitation
-  ones, protocol3 all 27; an action's label is its position in the protocol's list.
-- Splits (train / validation): ``random`` draws, for the k-th action of the protocol, a
-  permutation of the 40 subjects from the legacy numpy generator seeded ``seed + k`` and
-  trains on the first 80 % (the toolbox's per-action seeding, so the same seed gives the
-  same membership); ``cross-subject`` validates on S05, S10, ..., S40; ``cross-scene``
-  validates on E04 (S31-S40); ``manual`` reads subjects and actions from a TOML file.
-- Flaws, handled as the toolbox does and counted: a frame whose file is zero bytes in any
-  requested modality is skipped; in ``CSIamp`` inf becomes NaN and a NaN takes the mean of
-  its packet (the ``[:, :, p]`` slice), then the frame is min-max normalized. A missing
-  modality folder, a missing or unreadable file is reported with its path and its
-  frames are skipped (the toolbox would stop there).
-
-The reader is lazy: listing the tree reads directories only, a client reads only its own
-frames, and ground truths are kept in a small LRU cache. :func:`load_client_data` and
-:func:`load_global_test` give the Flower layer MM-Fi partitions with the simulator's
-client types (:mod:`umeda_flwr.data.partition`). :func:`export_simulation` writes the
-simulator's people, moving continuously through 297-frame sequences, in this layout.
+See :mod:`umeda_flwr.data.mmfi` for the layout and how its flaws are handled.
 """
 
 from __future__ import annotations
@@ -39,8 +11,7 @@ import re
 import sys
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field, replace
-from functools import lru_cache
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -50,27 +21,11 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-from umeda_flwr.config import MMFiConfig, UmedaConfig
-from umeda_flwr.data.partition import PROFILES, ClientData, ClientProfile, client_profile
-from umeda_flwr.data.sensors import (
-    SCENES,
-    render_depth,
-    render_lidar,
-    render_mmwave,
-    render_wifi_csi,
-)
+from umeda_flwr.config import MMFiConfig
 from umeda_flwr.data.synthetic import (
-    ACTIONS,
-    HEADING_SPREAD_RAD,
-    PACKET_RATE_HZ,
-    PACKETS,
     SensorSpec,
-    animate,
-    make_subject,
 )
 from umeda_flwr.data.types import MODALITIES, NUM_JOINTS, POINT_CHANNELS, SensingData
-
-# --------------------------------------------------------------------------- conventions
 
 #: Every modality folder of the release, in the toolbox's order.
 ALL_MODALITIES: tuple[str, ...] = (
@@ -145,8 +100,8 @@ _SCENE_RE = re.compile(r"^E\d\d$")
 _SUBJECT_RE = re.compile(r"^S\d\d$")
 _ACTION_RE = re.compile(r"^A\d\d$")
 _FRAME_RE = re.compile(r"^frame(\d+)\.\w+$")
-# Independent random streams derived from the run seed.
-_PRESENCE_STREAM, _SUBSAMPLE_STREAM, _GLOBAL_STREAM = 41, 43, 47
+# A random stream derived from the run seed (federation.py has the others).
+_SUBSAMPLE_STREAM = 43
 
 
 class NotMMFiTreeError(ValueError):
@@ -155,7 +110,7 @@ class NotMMFiTreeError(ValueError):
 
 def scene_of(subject: str) -> str:
     """The scene a subject was recorded in: S01-S10 in E01, S11-S20 in E02, ..."""
-    number = _number(subject, "S")
+    number = id_number(subject, "S")
     if not 1 <= number <= SUBJECTS_PER_SCENE * NUM_SCENES:
         raise ValueError(f"subject {subject!r} does not exist in MM-Fi (S01..S40)")
     return f"E{(number - 1) // SUBJECTS_PER_SCENE + 1:02d}"
@@ -171,13 +126,12 @@ def action_label(action: str, protocol: str) -> int:
     return PROTOCOL_ACTIONS[protocol].index(action)
 
 
-def _number(name: str, prefix: str) -> int:
+def id_number(name: str, prefix: str) -> int:
+    """The number of an MM-Fi name: ``id_number("S07", "S") == 7``; ValueError otherwise."""
     if len(name) != 3 or name[0] != prefix or not name[1:].isdigit():
         raise ValueError(f"{name!r} is not an MM-Fi {prefix}xx name")
     return int(name[1:])
 
-
-# --------------------------------------------------------------------------- splits
 
 SplitForm = dict[str, tuple[str, ...]]
 
@@ -254,9 +208,6 @@ def read_split_file(path: str | Path, protocol: str) -> tuple[SplitForm, SplitFo
 
 def _sorted_form(form: dict[str, list[str]]) -> SplitForm:
     return {s: tuple(sorted(a)) for s, a in sorted(form.items())}
-
-
-# --------------------------------------------------------------------------- reading
 
 
 @dataclass(frozen=True, order=True)
@@ -543,8 +494,8 @@ class MMFiReader:
                     inputs[m].append(frame[m].astype(np.float32))
             pose.append(gt[index])
             action.append(action_label(seq.action, protocol))
-            scene.append(_number(seq.scene, "E") - 1)
-            subject.append(_number(seq.subject, "S"))
+            scene.append(id_number(seq.scene, "E") - 1)
+            subject.append(id_number(seq.subject, "S"))
         n = len(pose)
         arrays = {m: _stack(inputs[m], n, _empty_shape(m, spec)) for m in names}
         mask_arrays = {
@@ -581,7 +532,7 @@ def _frame_sizes(folder: Path, suffix: str) -> dict[int, int]:
 
 
 def _frame_rng(seed: int, seq: SequenceKey, index: int, modality: str) -> np.random.Generator:
-    ids = [_number(seq.scene, "E"), _number(seq.subject, "S"), _number(seq.action, "A")]
+    ids = [id_number(seq.scene, "E"), id_number(seq.subject, "S"), id_number(seq.action, "A")]
     return np.random.default_rng(
         [seed, _SUBSAMPLE_STREAM, *ids, index, ALL_MODALITIES.index(modality)]
     )
@@ -619,9 +570,6 @@ def _empty_shape(modality: str, spec: SensorSpec) -> tuple[int, ...]:
 
 def _stack(parts: list[np.ndarray], n: int, shape: tuple[int, ...]) -> np.ndarray:
     return np.stack(parts).astype(np.float32) if n else np.zeros((0, *shape), np.float32)
-
-
-# --------------------------------------------------------------------------- inspection
 
 
 def inspect_tree(
@@ -691,496 +639,3 @@ def _count_skipped(reader: MMFiReader, sequences: list[SequenceKey], modalities:
                         zero[i] = True
         total += int(zero.sum())
     return total
-
-
-# --------------------------------------------------------------------------- federation
-
-
-@dataclass(frozen=True)
-class MMFiClientProfile(ClientProfile):
-    """A client of an MM-Fi federation: the simulator's profile fields plus its sensors."""
-
-    spec: SensorSpec = SensorSpec(modalities=("wifi-csi",))
-    subject_names: tuple[str, ...] = ()
-
-    @property
-    def sensors(self) -> SensorSpec:
-        """The sensors this client reads (its type's profile within ``mmfi.modalities``)."""
-        return self.spec
-
-
-@dataclass(frozen=True)
-class _Federation:
-    reader: MMFiReader
-    train: tuple[SequenceKey, ...]
-    val: tuple[SequenceKey, ...]
-
-
-@lru_cache(maxsize=2)
-def _federation(root: str, protocol: str, split: str, split_file: str, seed: int) -> _Federation:
-    reader = MMFiReader(root)
-    train_form, val_form = split_forms(protocol, split, seed=seed, split_file=split_file)
-    allowed = set(PROTOCOL_ACTIONS[protocol])
-
-    def member(seq: SequenceKey, form: SplitForm) -> bool:
-        return seq.action in allowed and seq.action in form.get(seq.subject, ())
-
-    seqs = reader.sequences()
-    return _Federation(
-        reader=reader,
-        train=tuple(s for s in seqs if member(s, train_form)),
-        val=tuple(s for s in seqs if member(s, val_form)),
-    )
-
-
-def _fed(cfg: UmedaConfig) -> _Federation:
-    m = cfg.mmfi
-    return _federation(
-        str(Path(cfg.mmfi_root).resolve()), m.protocol, m.split, m.split_file, cfg.seed
-    )
-
-
-def client_spec(profile: str, modalities: Sequence[str]) -> tuple[str, SensorSpec]:
-    """A client type's sensors within the configured modalities, and its profile name.
-
-    The profile's streams that ``modalities`` lacks are dropped; a profile left with none
-    reads all of ``modalities`` at its own resolutions (e.g. type B on a Wi-Fi-only run).
-    """
-    base = PROFILES[profile]
-    mine = tuple(m for m in MODALITIES if m in base.modalities and m in modalities)
-    if mine == base.modalities:
-        return profile, base
-    mine = mine or tuple(m for m in MODALITIES if m in modalities)
-    return f"{profile}:{'+'.join(mine)}", replace(base, modalities=mine)
-
-
-def client_items(
-    partition_id: int, num_partitions: int, cfg: UmedaConfig
-) -> tuple[MMFiClientProfile, list[tuple[SequenceKey, int]]]:
-    """Who client ``partition_id`` is and which training frames it holds (no frame is read).
-
-    ``mmfi.clients = "subject"``: the train split's subjects are dealt round-robin over the
-    partitions (one subject each when there are as many partitions as subjects).
-    ``"scene-sensor"``: partitions sit in scenes as the simulator's do (consecutive groups of
-    ``data.client-types``); the clients of a scene share its frames by a Dirichlet
-    (``data.dirichlet-alpha``) split over actions (flwr_datasets' DirichletPartitioner).
-    The client type (sensor profile) follows the simulator: types cycle over partition ids.
-    """
-    base = client_profile(partition_id, num_partitions, cfg.data)
-    fed = _fed(cfg)
-    name, spec = client_spec(base.profile, cfg.mmfi.modality_list)
-    if not fed.train:
-        raise ValueError(
-            f"mmfi-root {cfg.mmfi_root!r} has no training sequences for mmfi.protocol="
-            f"{cfg.mmfi.protocol!r} and mmfi.split={cfg.mmfi.split!r}"
-        )
-    if cfg.mmfi.clients == "subject":
-        subjects = sorted({s.subject for s in fed.train})
-        if num_partitions > len(subjects):
-            raise ValueError(
-                f"mmfi.clients='subject': the train split of {cfg.mmfi_root!r} has "
-                f"{len(subjects)} subjects ({', '.join(subjects)}), fewer than "
-                f"num-partitions={num_partitions}"
-            )
-        mine = subjects[partition_id::num_partitions]
-        seqs = [s for s in fed.train if s.subject in mine]
-        items = fed.reader.items(seqs, spec.modalities, stride=cfg.mmfi.frame_stride)
-        scene = scene_of(mine[0])
-    else:
-        scenes = sorted({s.scene for s in fed.train})
-        width = len(cfg.data.types)
-
-        def scene_for(pid: int) -> str:
-            return scenes[(pid // width) % len(scenes)]
-
-        scene = scene_for(partition_id)
-        peers = [q for q in range(num_partitions) if scene_for(q) == scene]
-        # Every client of the scene sees the same frame pool: those usable in all its streams.
-        pool_mods = tuple(m for m in MODALITIES if m in cfg.mmfi.modality_list)
-        pool = fed.reader.items(
-            [s for s in fed.train if s.scene == scene], pool_mods, stride=cfg.mmfi.frame_stride
-        )
-        share = _dirichlet_share(pool, len(peers), cfg, scene)[peers.index(partition_id)]
-        items = [pool[i] for i in share]
-        mine = sorted({seq.subject for seq, _ in items})
-    profile = MMFiClientProfile(
-        partition_id=partition_id,
-        client_type=base.client_type,
-        profile=name,
-        scene=scene,
-        subjects=tuple(_number(s, "S") for s in mine),
-        spec=spec,
-        subject_names=tuple(mine),
-    )
-    return profile, items
-
-
-def _dirichlet_share(
-    pool: list[tuple[SequenceKey, int]], parts: int, cfg: UmedaConfig, scene: str
-) -> list[np.ndarray]:
-    if parts == 1:
-        return [np.arange(len(pool))]
-    from datasets import Dataset
-    from flwr_datasets.partitioner import DirichletPartitioner
-
-    labels = np.array([_number(seq.action, "A") for seq, _ in pool], dtype=np.int64)
-    partitioner = DirichletPartitioner(
-        num_partitions=parts,
-        partition_by="action",
-        alpha=cfg.data.dirichlet_alpha,
-        min_partition_size=max(1, len(pool) // (4 * parts)),
-        self_balancing=True,
-        seed=cfg.seed + _number(scene, "E"),
-    )
-    partitioner.dataset = Dataset.from_dict({"action": labels, "row": np.arange(len(pool))})
-    try:
-        return [np.sort(np.asarray(partitioner.load_partition(k)["row"])) for k in range(parts)]
-    except ValueError as err:
-        raise ValueError(
-            f"mmfi.clients='scene-sensor': scene {scene} has {len(pool)} frames, too few to "
-            f"split over its {parts} clients by data.dirichlet-alpha ({err})"
-        ) from None
-
-
-def load_client_data(partition_id: int, num_partitions: int, cfg: UmedaConfig) -> ClientData:
-    """Client ``partition_id``'s MM-Fi frames: train split and its local held-out part.
-
-    The held-out part is the last ``data.test-fraction`` of the client's frames of each
-    sequence (later in time, so neighbouring frames do not leak into it). A type-C client
-    drops each stream on some frames, as in the simulator.
-    """
-    profile, items = client_items(partition_id, num_partitions, cfg)
-    fed = _fed(cfg)
-    train_items, test_items = _temporal_split(items, cfg.data.test_fraction)
-    rng = np.random.default_rng([cfg.seed, _PRESENCE_STREAM, partition_id])
-    parts = []
-    for chunk in (train_items, test_items):
-        data = fed.reader.load(chunk, profile.spec, protocol=cfg.mmfi.protocol, seed=cfg.seed)
-        parts.append(_drop_streams(data, profile.spec.missing_prob, rng))
-    if len(parts[0]) == 0:
-        raise ValueError(
-            f"MM-Fi client {partition_id} ({', '.join(profile.subject_names)}) has no "
-            f"readable training frame in {cfg.mmfi_root!r}; see `umeda data inspect`"
-        )
-    return ClientData(profile=profile, train=parts[0], test=parts[1])
-
-
-def _temporal_split(
-    items: list[tuple[SequenceKey, int]], fraction: float
-) -> tuple[list[tuple[SequenceKey, int]], list[tuple[SequenceKey, int]]]:
-    by_seq: dict[SequenceKey, list[int]] = {}
-    for seq, i in items:
-        by_seq.setdefault(seq, []).append(i)
-    train, test = [], []
-    for seq, frames in by_seq.items():
-        n_test = int(round(fraction * len(frames))) if len(frames) > 1 else 0
-        cut = len(frames) - n_test
-        train += [(seq, i) for i in frames[:cut]]
-        test += [(seq, i) for i in frames[cut:]]
-    if not test and len(train) > 1:
-        test.append(train.pop())
-    return train, test
-
-
-def _drop_streams(data: SensingData, prob: float, rng: np.random.Generator) -> SensingData:
-    """Type-C presence: each stream missing with ``prob``, never all of a sample's."""
-    names = list(data.inputs)
-    if prob == 0.0 or len(data) == 0 or len(names) < 2:
-        return data
-    present = rng.random((len(data), len(names))) >= prob
-    empty = ~present.any(axis=1)
-    present[empty, rng.integers(0, len(names), len(data))[empty]] = True
-    for j, m in enumerate(names):
-        data.present[m] = present[:, j]
-        data.inputs[m][~present[:, j]] = 0.0
-        if m in data.masks:
-            data.masks[m][~present[:, j]] = False
-    return data
-
-
-def load_global_test(cfg: UmedaConfig) -> list[tuple[str, SensingData]]:
-    """The server's held-out set: up to ``data.global-test-samples`` validation frames.
-
-    Frames are drawn uniformly (seeded) from the split's validation sequences and dealt
-    over the sensor profiles of ``data.client-types``, one group per profile.
-    """
-    fed = _fed(cfg)
-    mods = tuple(m for m in MODALITIES if m in cfg.mmfi.modality_list)
-    pool = fed.reader.items(fed.val, mods, stride=cfg.mmfi.frame_stride)
-    if not pool:
-        raise ValueError(
-            f"mmfi-root {cfg.mmfi_root!r} has no validation frames for mmfi.protocol="
-            f"{cfg.mmfi.protocol!r} and mmfi.split={cfg.mmfi.split!r} (which validates on "
-            f"{_describe_val(cfg)})"
-        )
-    rng = np.random.default_rng([cfg.seed, _GLOBAL_STREAM])
-    size = min(cfg.data.global_test_samples, len(pool))
-    chosen = np.sort(rng.choice(len(pool), size, replace=False))
-    profiles = []
-    for t in dict.fromkeys(cfg.data.types):
-        profiles += ["A-wifi", "A-lidar"] if t == "A" else [t]
-    groups = []
-    for g, profile in enumerate(profiles):
-        items = [pool[i] for i in chosen[g :: len(profiles)]]
-        if not items:
-            continue
-        name, spec = client_spec(profile, cfg.mmfi.modality_list)
-        data = fed.reader.load(items, spec, protocol=cfg.mmfi.protocol, seed=cfg.seed)
-        data = _drop_streams(data, spec.missing_prob, rng)
-        if len(data):
-            groups.append((f"mmfi/{name}", data))
-    if not groups:
-        raise ValueError(f"mmfi-root {cfg.mmfi_root!r}: no readable validation frame")
-    return groups
-
-
-def _describe_val(cfg: UmedaConfig) -> str:
-    split = cfg.mmfi.split
-    if split == "cross-scene":
-        return "E04, subjects S31-S40"
-    if split == "cross-subject":
-        return ", ".join(CROSS_SUBJECT_VAL)
-    if split == "manual":
-        return f"the [val_dataset] of {cfg.mmfi.split_file}"
-    return "8 of the 40 subjects per action, drawn from the seed"
-
-
-# --------------------------------------------------------------------------- writing
-
-# MM-Fi action -> (simulator motion, mirrored left/right). Mirroring swaps the body's
-# sides, so "left" and "right" variants of one motion stay different actions.
-ACTION_MOTIONS: dict[str, tuple[str, bool]] = {
-    "A01": ("side-bend", False),  # stretching and relaxing
-    "A02": ("wave", False),  # chest expansion (horizontal)
-    "A03": ("stand", False),  # chest expansion (vertical)
-    "A04": ("twist", False),  # twist (left)
-    "A05": ("twist", True),  # twist (right)
-    "A06": ("march", False),  # mark time
-    "A07": ("raise-left-hand", False),  # limb extension (left)
-    "A08": ("raise-left-hand", True),  # limb extension (right)
-    "A09": ("lunge", False),  # lunge (toward left-front)
-    "A10": ("lunge", True),  # lunge (toward right-front)
-    "A11": ("jumping-jack", False),  # limb extension (both)
-    "A12": ("squat", False),  # squat
-    "A13": ("raise-left-hand", False),  # raising hand (left)
-    "A14": ("raise-right-hand", False),  # raising hand (right)
-    "A15": ("lunge", False),  # lunge (toward left side)
-    "A16": ("lunge", True),  # lunge (toward right side)
-    "A17": ("wave", False),  # waving hand (left)
-    "A18": ("wave", True),  # waving hand (right)
-    "A19": ("bow", False),  # picking up things
-    "A20": ("twist", False),  # throwing (toward left side)
-    "A21": ("twist", True),  # throwing (toward right side)
-    "A22": ("kick", False),  # kicking (toward left side)
-    "A23": ("kick", True),  # kicking (toward right side)
-    "A24": ("side-bend", False),  # body extension (left)
-    "A25": ("side-bend", True),  # body extension (right)
-    "A26": ("jumping-jack", False),  # jumping up
-    "A27": ("bow", False),  # bowing
-}
-_LEFT_RIGHT = ((1, 4), (2, 5), (3, 6), (11, 14), (12, 15), (13, 16))
-_VELOCITY_DT = 0.005
-
-
-def _sequence_times(frames: int) -> np.ndarray:
-    """Per frame: the CSI packet times centred on it, the frame time, two velocity probes."""
-    packets = (np.arange(PACKETS) - 0.5 * (PACKETS - 1)) / PACKET_RATE_HZ
-    local = np.concatenate([packets, [0.0, -_VELOCITY_DT, _VELOCITY_DT]])
-    return (np.arange(frames)[:, None] / FRAME_RATE_HZ + local[None, :]).reshape(-1)
-
-
-def simulate_sequence(
-    subject: int,
-    action: str,
-    *,
-    scene: str,
-    frames: int = FRAMES_PER_SEQUENCE,
-    sensors: SensorSpec,
-    rng: np.random.Generator,
-    subject_seed: int = 0,
-) -> SensingData:
-    """A simulated MM-Fi sequence: ``subject`` performing MM-Fi ``action`` for ``frames``.
-
-    The person stands at one place facing the sensor rig (as MM-Fi's subjects do) and the
-    action's phase advances continuously at :data:`FRAME_RATE_HZ`; every frame is rendered
-    by the simulator's sensor models. Labels use protocol3 (``action`` index in A01..A27).
-    """
-    motion, mirrored = ACTION_MOTIONS[action]
-    room = SCENES[scene]
-    person = make_subject(subject, seed=subject_seed)
-    position = rng.uniform(room.walk_min, room.walk_max)
-    rig = np.asarray(room.lidar_pos[:2])
-    toward = float(np.arctan2(rig[1] - position[1], rig[0] - position[0]))
-    heading = toward + float(rng.vonmises(0.0, 1.0 / HEADING_SPREAD_RAD**2))
-    phase = rng.uniform(0.0, 2 * np.pi)
-    times = _sequence_times(frames)
-    body = animate(person, [ACTIONS.index(motion)], [phase], np.zeros((1, 2)), [0.0], times)[
-        0
-    ].reshape(frames, PACKETS + 3, NUM_JOINTS, 3)
-    if mirrored:
-        body = body[..., _mirror_order(), :] * np.array([1.0, -1.0, 1.0])
-    c, s = np.cos(heading), np.sin(heading)
-    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    joints = body @ turn.T + np.array([position[0], position[1], 0.0])
-    pose = joints[:, PACKETS]
-    velocity = (joints[:, PACKETS + 2] - joints[:, PACKETS + 1]) / (2 * _VELOCITY_DT)
-    names = [m for m in MODALITIES if m in sensors.modalities]
-    streams = dict(zip(MODALITIES, rng.integers(0, 2**63 - 1, len(MODALITIES)), strict=True))
-    inputs, masks = {}, {}
-    for name in names:
-        stream = np.random.default_rng(streams[name])
-        if name == "wifi-csi":
-            inputs[name] = render_wifi_csi(joints[:, :PACKETS], room, stream)
-        elif name == "lidar":
-            inputs[name], masks[name] = render_lidar(pose, room, sensors.lidar_points, stream)
-        elif name == "mmwave":
-            inputs[name], masks[name] = render_mmwave(
-                pose, velocity, room, sensors.mmwave_points, stream
-            )
-        else:
-            inputs[name] = render_depth(pose, room, sensors.depth_shape)
-    return SensingData(
-        inputs=inputs,
-        masks=masks,
-        present={m: np.ones(frames, dtype=bool) for m in names},
-        pose=pose.astype(np.float32),
-        action=np.full(frames, action_label(action, "protocol3"), dtype=np.int64),
-        location=pose[:, 0, :2].astype(np.float32),
-        scene=np.full(frames, room.index, dtype=np.int64),
-        subject=np.full(frames, subject, dtype=np.int64),
-        meta={"source": "synthetic"},
-    )
-
-
-def _mirror_order() -> list[int]:
-    order = list(range(NUM_JOINTS))
-    for left, right in _LEFT_RIGHT:
-        order[left], order[right] = right, left
-    return order
-
-
-def write_sequence(root: str | Path, seq: SequenceKey, data: SensingData) -> Path:
-    """Write ``data`` (one sequence's frames) in MM-Fi's layout under ``root``.
-
-    Every modality of ``data`` goes to its folder, frame ``i`` to ``frame{i+1:03d}``: point
-    clouds as raw float64 (only the masked points), CSI as a MATLAB ``.mat`` with key
-    ``CSIamp`` (float64, 3 x 114 x 10), depth as a 16-bit PNG in millimetres; the poses
-    as ``ground_truth.npy`` (float64, frames x 17 x 3, metres).
-    """
-    from PIL import Image
-    from scipy.io import savemat
-
-    folder = seq.path(Path(root))
-    folder.mkdir(parents=True, exist_ok=True)
-    for name in data.modalities:
-        (folder / name).mkdir(exist_ok=True)
-        for i in range(len(data)):
-            path = seq.frame_path(Path(root), name, i)
-            arr = data.inputs[name][i]
-            if name in POINT_CHANNELS:
-                path.write_bytes(arr[data.masks[name][i]].astype(np.float64).tobytes())
-            elif name == "wifi-csi":
-                savemat(str(path), {CSI_KEY: arr.astype(np.float64)})
-            else:
-                mm = np.clip(np.round(arr.astype(np.float64) * 1000.0), 0, 65535)
-                Image.fromarray(mm.astype(np.uint16)).save(path, format="PNG")
-    np.save(folder / GROUND_TRUTH, data.pose.astype(np.float64))
-    return folder
-
-
-def export_plan(scenes: int, subjects_per_scene: int, actions: int) -> list[SequenceKey]:
-    """The sequences an export writes: subjects numbered by scene as in MM-Fi, A01..A{n}."""
-    if not 1 <= scenes <= NUM_SCENES:
-        raise ValueError(f"scenes must be in [1, {NUM_SCENES}], got {scenes}")
-    if not 1 <= subjects_per_scene <= SUBJECTS_PER_SCENE:
-        raise ValueError(
-            f"subjects per scene must be in [1, {SUBJECTS_PER_SCENE}], got {subjects_per_scene}"
-        )
-    if not 1 <= actions <= len(ALL_ACTIONS):
-        raise ValueError(f"actions must be in [1, {len(ALL_ACTIONS)}], got {actions}")
-    return [
-        SequenceKey(f"E{e:02d}", f"S{(e - 1) * SUBJECTS_PER_SCENE + j:02d}", ALL_ACTIONS[a])
-        for e in range(1, scenes + 1)
-        for j in range(1, subjects_per_scene + 1)
-        for a in range(actions)
-    ]
-
-
-#: The sensors of an export: the simulator's dense resolutions.
-EXPORT_LIDAR_POINTS = 512
-EXPORT_MMWAVE_POINTS = 64
-
-
-def export_simulation(
-    out: str | Path,
-    *,
-    scenes: int = 2,
-    subjects_per_scene: int = 2,
-    actions: int = 3,
-    frames: int = FRAMES_PER_SEQUENCE,
-    modalities: Sequence[str] = ("lidar", "mmwave", "wifi-csi"),
-    seed: int = 0,
-    progress: Callable[[Iterable], Iterable] | None = None,
-) -> list[SequenceKey]:
-    """Simulate an MM-Fi-shaped dataset and write it under ``out``; returns its sequences.
-
-    Each sequence comes from its own random stream ``(seed, scene, subject, action)``, so
-    an export is a pure function of its arguments and a larger export contains a smaller
-    one's sequences unchanged. With ``frames = 297`` the tree loads in MM-Fi's toolbox.
-    """
-    if frames < 1:
-        raise ValueError(f"frames must be >= 1, got {frames}")
-    unknown = [m for m in modalities if m not in MODALITIES]
-    if unknown or not modalities:
-        raise ValueError(f"modalities must be a non-empty subset of {MODALITIES}, got {unknown}")
-    plan = export_plan(scenes, subjects_per_scene, actions)
-    spec = SensorSpec(
-        modalities=tuple(m for m in MODALITIES if m in modalities),
-        lidar_points=EXPORT_LIDAR_POINTS,
-        mmwave_points=EXPORT_MMWAVE_POINTS,
-    )
-    for seq in progress(plan) if progress else plan:
-        ids = [_number(seq.scene, "E"), _number(seq.subject, "S"), _number(seq.action, "A")]
-        rng = np.random.default_rng([seed, *ids])
-        data = simulate_sequence(
-            _number(seq.subject, "S"),
-            seq.action,
-            scene=seq.scene,
-            frames=frames,
-            sensors=spec,
-            rng=rng,
-            subject_seed=seed,
-        )
-        write_sequence(out, seq, data)
-    return plan
-
-
-__all__ = [
-    "ACTION_MOTIONS",
-    "ALL_ACTIONS",
-    "ALL_MODALITIES",
-    "ALL_SUBJECTS",
-    "FRAMES_PER_SEQUENCE",
-    "MMFiClientProfile",
-    "MMFiReader",
-    "NotMMFiTreeError",
-    "PROTOCOL_ACTIONS",
-    "ReadReport",
-    "SequenceKey",
-    "action_label",
-    "client_items",
-    "export_plan",
-    "export_simulation",
-    "inspect_tree",
-    "list_sequences",
-    "load_client_data",
-    "load_global_test",
-    "min_max",
-    "num_actions",
-    "read_split_file",
-    "repair_csi",
-    "scene_of",
-    "simulate_sequence",
-    "split_forms",
-    "write_sequence",
-]

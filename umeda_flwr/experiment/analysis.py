@@ -1,0 +1,365 @@
+"""An experiment's analyses: the summary table, sweeps, communication and missing streams.
+
+Reads the runs' ``results.json`` records (``DIR/runs/*.json``) and writes ``summary.csv``
+and the plots; nothing here runs Flower.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from umeda_flwr.config import UmedaConfig
+from umeda_flwr.experiment.spec import Experiment, ExperimentError
+
+METRICS = ("mpjpe_mm", "top1", "loc_rmse_cm")
+SUMMARY_COLUMNS = [
+    "method",
+    "strategy",
+    "seeds",
+    *[f"{m}_{s}" for m in METRICS for s in ("mean", "std")],
+    "pa_mpjpe_mm_mean",
+    "fed_mpjpe_mm_mean",
+    "fed_loc_rmse_cm_mean",
+    "mean_predictor_mpjpe_mm",
+    "mean_predictor_loc_rmse_cm",
+    "privacy",
+    "epsilon_spent",
+    "bytes_total_mb_mean",
+    "wall_s_mean",
+    "evaluated_on",
+]
+
+
+def load_runs(out: Path, order: Iterable[str]) -> dict[str, list[dict[str, Any]]]:
+    """Every stored run of ``out/runs``, by method (in ``order``), sorted by seed."""
+    runs: dict[str, list[dict[str, Any]]] = {}
+    for name in order:
+        found = []
+        for path in (out / "runs").glob(f"{name}-seed*.json"):
+            tail = path.stem[len(name) + len("-seed") :]
+            if tail.isdigit():
+                found.append((int(tail), json.loads(path.read_text())))
+        if found:
+            runs[name] = [r for _, r in sorted(found, key=lambda x: x[0])]
+    return runs
+
+
+def is_local(record: Mapping[str, Any]) -> bool:
+    """True for the ``local`` baseline, whose global-set numbers are its clients' mean."""
+    return "fed_global-mpjpe_mm" in record["final"]
+
+
+def global_metrics(record: Mapping[str, Any]) -> dict[str, float]:
+    """MPJPE, top-1, RMSE and PA-MPJPE of a run on the global held-out set.
+
+    For ``local`` (no global model) the plain mean over clients of each client's own model
+    on the global set; for every other method the final global model.
+    """
+    final = record["final"]
+    prefix = "fed_global-" if is_local(record) else ""
+    return {k: float(final[prefix + k]) for k in (*METRICS, "pa_mpjpe_mm")}
+
+
+def privacy_label(config: Mapping[str, Any]) -> str:
+    """One phrase saying what a run's privacy is, e.g. ``spdp eps=2 per-round scope=all``."""
+    mechanism = config.get("privacy.mechanism", "none")
+    if mechanism == "none":
+        return "none"
+    return (
+        f"{mechanism} eps={config['privacy.epsilon']:g} delta={config['privacy.delta']:g} "
+        f"{config['privacy.calibration']} scope={config['privacy.scope']} "
+        f"clip={config['privacy.clip']:g}"
+        + (f" kappa={config['privacy.kappa']:g}" if mechanism == "spdp" else "")
+    )
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (0 for a single value)."""
+    arr = np.asarray(values, dtype=float)
+    return float(arr.mean()), float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
+
+
+def summarize(
+    experiment: Experiment, runs: Mapping[str, list[dict[str, Any]]]
+) -> list[dict[str, Any]]:
+    """One summary row per method that has runs (mean and std over its seeds)."""
+    rows = []
+    for name, records in runs.items():
+        config = records[0]["config"]
+        scores = [global_metrics(r) for r in records]
+        row: dict[str, Any] = {
+            "method": name,
+            "strategy": config.get("strategy", ""),
+            "seeds": len(records),
+        }
+        for metric in METRICS:
+            row[f"{metric}_mean"], row[f"{metric}_std"] = _mean_std([s[metric] for s in scores])
+        row["pa_mpjpe_mm_mean"] = _mean_std([s["pa_mpjpe_mm"] for s in scores])[0]
+        for key in ("fed_mpjpe_mm", "fed_loc_rmse_cm"):
+            row[f"{key}_mean"] = _mean_std([float(r["final"][key]) for r in records])[0]
+        for key in ("mean_predictor_mpjpe_mm", "mean_predictor_loc_rmse_cm"):
+            row[key] = _mean_std([float(r["final"][key]) for r in records])[0]
+        row["privacy"] = privacy_label(config)
+        spent = [r["rounds"][-1].get("epsilon") for r in records]
+        row["epsilon_spent"] = "" if any(e is None for e in spent) else max(spent)
+        row["bytes_total_mb_mean"] = _mean_std([total_bytes(r) / 1e6 for r in records])[0]
+        row["wall_s_mean"] = _mean_std([float(r["final"]["wall_s"]) for r in records])[0]
+        row["evaluated_on"] = (
+            "mean over clients of own model on global set"
+            if is_local(records[0])
+            else "global model on global set"
+        )
+        rows.append(row)
+    return rows
+
+
+def total_bytes(record: Mapping[str, Any], upto_round: int | None = None) -> int:
+    """Bytes up + down of a run over its rounds (up to and including ``upto_round``)."""
+    return int(
+        sum(
+            (r.get("bytes_up") or 0) + (r.get("bytes_down") or 0)
+            for r in record["rounds"]
+            if upto_round is None or r["round"] <= upto_round
+        )
+    )
+
+
+def write_summary(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    """``summary.csv``: :data:`SUMMARY_COLUMNS`, one row per method, floats to 4 digits."""
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: _fmt(row.get(k, "")) for k in SUMMARY_COLUMNS})
+
+
+def _fmt(value: Any) -> Any:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return value
+
+
+def write_analyses(
+    experiment: Experiment,
+    out: Path,
+    runs: Mapping[str, list[dict[str, Any]]],
+    rows: Sequence[Mapping[str, Any]],
+    *,
+    echo: Callable[[str], None] = print,
+) -> list[Path]:
+    """Plots and tables beyond the summary; the files written."""
+    written = []
+    methods = {m.name: m for m in experiment.methods}
+    if any(methods[r["method"]].x is not None for r in rows):
+        written.append(plot_sweep(experiment, rows, out / f"{experiment.name}.png"))
+    if experiment.target_loc_rmse_cm is not None:
+        written += write_comm(experiment, runs, out)
+    if experiment.test_missing:
+        written += write_missing(experiment, runs, out, echo=echo)
+    return written
+
+
+def plot_sweep(experiment: Experiment, rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
+    """MPJPE and localization RMSE against the sweep value, one line per series."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = {m.name: m for m in experiment.methods}
+    series: dict[str, list[tuple[float, Mapping[str, Any]]]] = {}
+    for row in rows:
+        m = methods[row["method"]]
+        if m.x is not None:
+            series.setdefault(m.series, []).append((m.x, row))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, metric, label in zip(
+        axes, ("mpjpe_mm", "loc_rmse_cm"), ("MPJPE (mm)", "loc RMSE (cm)"), strict=True
+    ):
+        for name, points in sorted(series.items()):
+            points.sort(key=lambda p: p[0])
+            xs = [p[0] for p in points]
+            ys = [p[1][f"{metric}_mean"] for p in points]
+            es = [p[1][f"{metric}_std"] for p in points]
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=name)
+        if any(p[1][f"{metric}_mean"] > 1e4 for pts in series.values() for p in pts):
+            ax.set_yscale("log")
+        ax.set_xlabel(experiment.x_label or "sweep value")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"experiment {experiment.name} (global held-out set)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def rounds_to_target(record: Mapping[str, Any], target_cm: float) -> int | None:
+    """First round whose global localization RMSE is at most ``target_cm`` (None: never)."""
+    key = "fed_global-loc_rmse_cm" if is_local(record) else "loc_rmse_cm"
+    for entry in record["rounds"]:
+        value = entry.get(key)
+        if entry["round"] >= 1 and value is not None and value <= target_cm:
+            return int(entry["round"])
+    return None
+
+
+def write_comm(
+    experiment: Experiment, runs: Mapping[str, list[dict[str, Any]]], out: Path
+) -> list[Path]:
+    """``comm.csv`` (rounds and MB to the RMSE target, per seed) and ``comm.png`` (curves)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    target = float(experiment.target_loc_rmse_cm or 0)
+    rows = []
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, records in runs.items():
+        for seed, record in enumerate(records):
+            reached = rounds_to_target(record, target)
+            rows.append(
+                {
+                    "method": name,
+                    "seed": seed,
+                    "target_loc_rmse_cm": target,
+                    "rounds_to_target": "" if reached is None else reached,
+                    "mb_to_target": "" if reached is None else total_bytes(record, reached) / 1e6,
+                    "rounds_run": len(record["rounds"]) - 1,
+                    "mb_per_round": total_bytes(record) / 1e6 / max(len(record["rounds"]) - 1, 1),
+                    "final_loc_rmse_cm": global_metrics(record)["loc_rmse_cm"],
+                }
+            )
+        first = records[0]
+        rounds = [r for r in first["rounds"] if r["round"] >= 1]
+        ax.plot(
+            [total_bytes(first, r["round"]) / 1e6 for r in rounds],
+            [r["loc_rmse_cm"] for r in rounds],
+            marker=".",
+            label=name,
+        )
+    ax.axhline(target, color="k", ls="--", lw=1, label=f"target {target:g} cm")
+    ax.set_xlabel("cumulative traffic up + down (MB)")
+    ax.set_ylabel("global loc RMSE (cm)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    png = out / "comm.png"
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    csv_path = out / "comm.csv"
+    with csv_path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["method"])
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: _fmt(v) for k, v in row.items()})
+    return [csv_path, png]
+
+
+def missing_modality_scores(
+    record: Mapping[str, Any], rates: Sequence[float], *, seed: int
+) -> list[dict[str, float]]:
+    """The run's final model on the global set with each stream dropped at each rate.
+
+    Needs the run folder's ``model.pt`` (``experiment.run_dir`` of the record). Drops are
+    drawn from a generator seeded with ``seed``, the same for every method.
+    """
+    import torch
+
+    from umeda_flwr.data.federation import load_global, num_actions
+    from umeda_flwr.nn.model import build_model, feature_seed
+    from umeda_flwr.training import drop_modalities, evaluate_groups, to_tensors
+
+    if is_local(record):
+        raise ExperimentError("the local baseline has no single model to re-evaluate")
+    run_dir = Path(record.get("experiment", {}).get("run_dir", ""))
+    weights = run_dir / "model.pt"
+    if not weights.is_file():
+        raise ExperimentError(f"no {weights}: rerun the method with --force to re-create it")
+    cfg = UmedaConfig.from_run_config(record["config"])
+    model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
+    model.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
+    model.redraw_features(feature_seed(cfg.seed, cfg.model.feature_redraw, cfg.num_server_rounds))
+    groups = [to_tensors(data) for _, data in load_global(cfg)]
+    out = []
+    for rate in rates:
+        gen = torch.Generator().manual_seed(seed)
+        dropped = [drop_modalities(g, rate, generator=gen) for g in groups]
+        out.append({"rate": rate, **evaluate_groups(model, dropped)})
+    return out
+
+
+def write_missing(
+    experiment: Experiment,
+    runs: Mapping[str, list[dict[str, Any]]],
+    out: Path,
+    *,
+    echo: Callable[[str], None] = print,
+) -> list[Path]:
+    """``missing.csv`` and ``missing.png``: metrics against the test-time drop rate."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = []
+    for name, records in runs.items():
+        for seed, record in enumerate(records):
+            try:
+                scores = missing_modality_scores(record, experiment.test_missing, seed=seed)
+            except ExperimentError as err:
+                echo(f"missing: {name} seed {seed} skipped: {err}")
+                continue
+            rows += [{"method": name, "seed": seed, **s} for s in scores]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, metric, label in zip(
+        axes, ("mpjpe_mm", "loc_rmse_cm"), ("MPJPE (mm)", "loc RMSE (cm)"), strict=True
+    ):
+        for name in runs:
+            pts = [r for r in rows if r["method"] == name]
+            rates = sorted({r["rate"] for r in pts})
+            ax.plot(
+                rates,
+                [np.mean([r[metric] for r in pts if r["rate"] == q]) for q in rates],
+                marker="o",
+                label=name,
+            )
+        ax.set_xlabel("share of each sample's streams dropped at test time")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    png = out / "missing.png"
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    csv_path = out / "missing.csv"
+    with csv_path.open("w", newline="") as f:
+        fields = ["method", "seed", "rate", "mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm"]
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: _fmt(row[k]) for k in fields})
+    return [csv_path, png]
+
+
+__all__ = [
+    "METRICS",
+    "SUMMARY_COLUMNS",
+    "global_metrics",
+    "is_local",
+    "load_runs",
+    "privacy_label",
+    "rounds_to_target",
+    "summarize",
+    "total_bytes",
+    "write_analyses",
+    "write_summary",
+]

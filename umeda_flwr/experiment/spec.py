@@ -1,0 +1,164 @@
+"""What an experiment is: a folder of run-config override files, and how one resolves.
+
+An experiment ``NAME`` is the folder ``conf/NAME/`` (see :mod:`umeda_flwr.experiment`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from flwr.common.config import flatten_dict
+
+from umeda_flwr.config import UmedaConfig
+
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+SETTINGS_FILE = "_experiment.toml"
+SETTINGS_KEYS = {"base", "supernodes", "seeds", "x-label", "target-loc-rmse-cm", "test-missing"}
+# Keys that name where a run writes, not what it computes (ignored when reusing a run).
+LOCATION_KEYS = ("output-dir", "run-name")
+
+
+class ExperimentError(ValueError):
+    """An experiment folder, method or run that cannot be used; the message says why."""
+
+
+@dataclass(frozen=True)
+class Method:
+    """One method (or sweep point) of an experiment: its name and run-config overrides."""
+
+    name: str
+    overrides: dict[str, Any]
+
+    @property
+    def series(self) -> str:
+        """The curve a sweep point belongs to (the name before ``@``)."""
+        return self.name.split("@", 1)[0]
+
+    @property
+    def x(self) -> float | None:
+        """The sweep value (the name after ``@``), or None for a plain method."""
+        if "@" not in self.name:
+            return None
+        try:
+            return float(self.name.split("@", 1)[1])
+        except ValueError:
+            raise ExperimentError(
+                f"method {self.name!r}: the part after '@' is not a number"
+            ) from None
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """An experiment folder ``conf/NAME`` parsed: its settings and methods."""
+
+    name: str
+    folder: Path
+    methods: list[Method]
+    supernodes: int = 12
+    seeds: int = 1
+    x_label: str = ""
+    target_loc_rmse_cm: float | None = None
+    test_missing: tuple[float, ...] = ()
+    base: dict[str, Any] = field(default_factory=dict)
+
+
+def read_overrides(path: Path) -> dict[str, Any]:
+    """A run-config override file as a flat dict (``a.b = 1`` and ``[a] b = 1`` alike)."""
+    try:
+        with path.open("rb") as f:
+            return _flat(tomllib.load(f), str(path))
+    except tomllib.TOMLDecodeError as err:
+        raise ExperimentError(f"{path}: not valid TOML: {err}") from err
+    except OSError as err:
+        raise ExperimentError(f"cannot read {path}: {err.strerror}") from err
+
+
+def load_experiment(folder: Path) -> Experiment:
+    """Parse ``folder`` (``conf/NAME``): settings, base files and one method per TOML file."""
+    if not folder.is_dir():
+        raise ExperimentError(f"no experiment folder {folder}")
+    settings: dict[str, Any] = {}
+    if (folder / SETTINGS_FILE).is_file():
+        with (folder / SETTINGS_FILE).open("rb") as f:
+            settings = tomllib.load(f)
+    unknown = sorted(set(settings) - SETTINGS_KEYS)
+    if unknown:
+        raise ExperimentError(f"{folder / SETTINGS_FILE}: unknown keys {unknown}")
+    bases = settings.get("base", [])
+    base: dict[str, Any] = {}
+    for rel in [bases] if isinstance(bases, str) else bases:
+        base.update(read_overrides((folder / rel).resolve()))
+    methods = [
+        Method(path.stem, read_overrides(path))
+        for path in sorted(folder.glob("*.toml"))
+        if not path.name.startswith("_")
+    ]
+    if not methods:
+        raise ExperimentError(f"{folder} has no method files (*.toml)")
+    target = settings.get("target-loc-rmse-cm")
+    return Experiment(
+        name=folder.name,
+        folder=folder,
+        methods=methods,
+        supernodes=int(settings.get("supernodes", 12)),
+        seeds=int(settings.get("seeds", 1)),
+        x_label=str(settings.get("x-label", "")),
+        target_loc_rmse_cm=None if target is None else float(target),
+        test_missing=tuple(float(r) for r in settings.get("test-missing", ())),
+        base=base,
+    )
+
+
+def app_defaults(app: Path) -> dict[str, Any]:
+    """The app's default run config (``[tool.flwr.app.config]`` of its pyproject.toml)."""
+    with (app / "pyproject.toml").open("rb") as f:
+        project = tomllib.load(f)
+    return _flat(project["tool"]["flwr"]["app"]["config"], str(app / "pyproject.toml"))
+
+
+def resolve(
+    experiment: Experiment, method: Method, seed: int, defaults: Mapping[str, Any]
+) -> dict[str, Any]:
+    """The full, validated run config of ``method`` with seed ``seed`` (no output keys)."""
+    overrides = {**experiment.base, **method.overrides, "seed": seed, "privacy.test-seed": seed}
+    for key in LOCATION_KEYS:
+        overrides.pop(key, None)
+    try:
+        cfg = UmedaConfig.from_run_config({**defaults, **overrides})
+    except ValueError as err:
+        raise ExperimentError(f"{experiment.folder / method.name}.toml: {err}") from err
+    return {k: v for k, v in cfg.to_run_config().items() if k not in LOCATION_KEYS}
+
+
+def run_id(method: str, seed: int) -> str:
+    """File stem of a run: ``<method>-seed<k>``."""
+    return f"{method}-seed{seed}"
+
+
+def _flat(table: dict[str, Any], where: str) -> dict[str, Any]:
+    """Flower's own flattening of a TOML table (``a.b = 1`` and ``[a] b = 1`` alike)."""
+    try:
+        return flatten_dict(table)
+    except ValueError as err:  # a value Flower's run config cannot hold (a list, say)
+        raise ExperimentError(f"{where}: {err}") from err
+
+
+__all__ = [
+    "LOCATION_KEYS",
+    "SETTINGS_FILE",
+    "Experiment",
+    "ExperimentError",
+    "Method",
+    "app_defaults",
+    "load_experiment",
+    "read_overrides",
+    "resolve",
+    "run_id",
+]
