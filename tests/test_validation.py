@@ -248,6 +248,8 @@ def test_wrapped_fedavg_averages_only_valid_replies_and_their_metrics():
     np.testing.assert_allclose(arrays["head.b"].numpy(), _global()["head.b"] + 2.0, rtol=1e-6)
     assert metrics["train-loss"] == pytest.approx(1.0)
     assert type(strategy.strategy) is FedAvg  # the user's strategy runs unchanged inside
+    patched = {"configure_train", "configure_evaluate", "aggregate_train", "aggregate_evaluate"}
+    assert not patched & set(vars(strategy.strategy))  # no method is patched onto it
 
 
 def test_too_few_valid_replies_keep_the_previous_model_and_say_so(caplog):
