@@ -48,12 +48,13 @@ def main(grid: Grid, context: Context) -> None:
     use_threads(cfg.server_threads)
     strategy = build_strategy(cfg)
     model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
-    run = RunStart.open(cfg, strategy, ArrayRecord(model.state_dict()))
+    state = model.state_dict()
+    run = RunStart.open(cfg, strategy, ArrayRecord(state))
     log_privacy(cfg)
     round_log = RoundLog()
     evaluator = GlobalEvaluator(cfg, run.recorder, round_log)
     nodes_at_start = len(list(grid.get_node_ids()))
-    rules = rules_from_config(cfg, model.state_dict(), kernel_keys(model.state_dict()))
+    rules = rules_from_config(cfg, state, kernel_keys(state))
     result = RunStrategy(
         strategy,
         num_rounds=cfg.num_server_rounds,
