@@ -16,7 +16,6 @@ release count the server sends for this partition.
 
 from __future__ import annotations
 
-import json
 from functools import lru_cache
 from logging import WARNING
 
@@ -109,14 +108,12 @@ def _ledger(
     if LEDGER_RECORD in context.state.config_records:
         text = str(context.state.config_records[LEDGER_RECORD]["ledger"])
         return ClientAccountant.from_json(calibration, text)
-    accountant = ClientAccountant(calibration)
     # A resumed run starts clients afresh; the server hands over the releases it recorded.
     prior = config.get(PRIOR_RELEASES, [])
-    if isinstance(prior, list) and 0 <= partition_id < len(prior) and int(prior[partition_id]):
-        ledger = json.loads(accountant.to_json())
-        ledger["releases"] = int(prior[partition_id])
-        accountant = ClientAccountant.from_json(calibration, json.dumps(ledger))
-    return accountant
+    releases = 0
+    if isinstance(prior, list) and 0 <= partition_id < len(prior):
+        releases = int(prior[partition_id])
+    return ClientAccountant(calibration, releases=releases)
 
 
 @lru_cache(maxsize=4)

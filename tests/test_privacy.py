@@ -617,3 +617,41 @@ def test_client_accountant_json_round_trip_and_calibration_change():
         ClientAccountant.from_json(changed, text)
     with pytest.raises(ValueError, match="ledger"):
         ClientAccountant.from_json(calibration, "not json")
+
+
+def test_client_accountant_starts_from_prior_releases():
+    calibration = accounting.calibrate(
+        epsilon=3.0, delta=1e-5, clip=1.0, calibration="total", releases=10
+    )
+    resumed = ClientAccountant(calibration, releases=4)
+    fresh = ClientAccountant(calibration)
+    for _ in range(4):
+        fresh.spend()
+    assert resumed.releases == 4 and resumed.epsilon_spent() == fresh.epsilon_spent()
+    assert resumed.to_json() != fresh.to_json()  # one event of 4 against four of 1
+    with pytest.raises(ValueError, match="releases"):
+        ClientAccountant(calibration, releases=-1)
+
+
+def test_client_accountant_carries_a_noise_change_by_composing_both():
+    delta = 1e-5
+    loose = accounting.calibrate(
+        epsilon=4.0, delta=delta, clip=1.0, calibration="per-round", releases=5
+    )
+    tight = accounting.calibrate(
+        epsilon=1.0, delta=delta, clip=1.0, calibration="per-round", releases=5
+    )
+    ledger = ClientAccountant(loose)
+    ledger.spend()
+    ledger.spend()
+    moved = ClientAccountant.from_json(tight, ledger.to_json())
+    moved.spend()
+    # Two releases at the loose noise and one at the tight, composed by an independent RDP sum.
+    from opacus.accountants import RDPAccountant
+
+    reference = RDPAccountant()
+    for multiplier in (loose.noise_multiplier,) * 2 + (tight.noise_multiplier,):
+        reference.step(noise_multiplier=multiplier, sample_rate=1.0)
+    assert moved.releases == 3
+    assert moved.epsilon_spent() == pytest.approx(reference.get_epsilon(delta=delta), rel=0.03)
+    assert moved.epsilon_spent() < ClientAccountant(loose, releases=3).epsilon_spent()

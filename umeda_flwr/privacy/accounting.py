@@ -10,9 +10,10 @@ private as (see :mod:`umeda_flwr.privacy.spdp`):
 - ``"total"``: epsilon is a client's budget for the whole run; the noise multiplier is the
   smallest whose RDP composition over the planned releases stays within it.
 
-Epsilon spent is reported with Flower's ``flwr.serverapp.RdpAccountant`` (dp-accounting). The
-client adds its noise itself, so the server sees each of its releases: a client's loss
-composes over the rounds it took part in, with no amplification by sampling. Adjacency is
+The calibrations are dp-accounting's (``get_sigma_gaussian``, ``calibrate_dp_mechanism``), and
+a client's ledger is Flower's ``flwr.serverapp.RdpAccountant``. The client adds its noise
+itself, so the server sees each of its releases: a client's loss composes over the rounds it
+took part in, with no amplification by sampling. Adjacency is
 client-level add-or-remove (the client's data vs. none); between two datasets of the same
 client (replace-one) the sensitivity is ``2 C``, i.e. the noise multiplier halves.
 """
@@ -22,9 +23,10 @@ from __future__ import annotations
 import json
 import math
 import numbers
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
+from dp_accounting import dp_event, mechanism_calibration, rdp
+from dp_accounting.gaussian_mechanism import get_sigma_gaussian
 from flwr.serverapp import (
     GaussianPrivacyEvent,
     NeighboringRelation,
@@ -32,14 +34,12 @@ from flwr.serverapp import (
     RdpAccountant,
     SamplingMethod,
 )
-from scipy.optimize import brentq
 from scipy.special import log_ndtr
 
 from umeda_flwr.config import CALIBRATIONS, UmedaConfig
 
-_MAX_BRACKET_STEPS = 200
-_TOTAL_RTOL = 1e-6
-_LEDGER_SCHEMA = 1
+# Absolute tolerance of the noise multiplier that a "total" calibration searches for.
+_TOTAL_TOL = 1e-7
 
 
 class BudgetExhausted(Exception):
@@ -79,8 +79,8 @@ def gaussian_delta(*, sigma: float, epsilon: float, sensitivity: float = 1.0) ->
 def analytic_gaussian_sigma(*, epsilon: float, delta: float, sensitivity: float = 1.0) -> float:
     """Smallest sigma for which the Gaussian mechanism is (epsilon, delta)-DP, any epsilon > 0.
 
-    Inverts :func:`gaussian_delta` (decreasing in sigma) by a bracketing root find on
-    ``log delta`` over ``log sigma``, then rounds up so the result never overshoots delta.
+    dp-accounting's ``get_sigma_gaussian`` finds the root of :func:`gaussian_delta`; the result
+    is then nudged up until it provably meets ``delta``, so it never overshoots.
 
     Parameters
     ----------
@@ -100,20 +100,13 @@ def analytic_gaussian_sigma(*, epsilon: float, delta: float, sensitivity: float 
     _check_positive("epsilon", epsilon)
     _check_delta(delta)
     _check_positive("sensitivity", sensitivity)
-    log_target = math.log(delta)
-
-    def excess(log_multiplier: float) -> float:
-        return _log_gaussian_delta(math.exp(log_multiplier), epsilon) - log_target
-
-    low = _bracket(excess, start=0.0, step=-1.0, keep_going=lambda value: value <= 0)
-    high = _bracket(excess, start=0.0, step=1.0, keep_going=lambda value: value > 0)
-    root = brentq(excess, low, high, xtol=1e-15, rtol=4 * 2.0**-52, maxiter=500)
-    sigma = math.exp(root) * sensitivity
-    for _ in range(1000):
-        if gaussian_delta(sigma=sigma, epsilon=epsilon, sensitivity=sensitivity) <= delta:
-            return sigma
-        sigma *= 1.0 + 1e-14
-    raise ArithmeticError(f"no sigma found for epsilon={epsilon}, delta={delta}")
+    root = float(get_sigma_gaussian(epsilon, delta, tol=1e-15)) * sensitivity
+    sigma, bump = root, 2.0**-52
+    while gaussian_delta(sigma=sigma, epsilon=epsilon, sensitivity=sensitivity) > delta:
+        sigma, bump = root * (1.0 + bump), 2.0 * bump
+        if bump > 1e-6:
+            raise ArithmeticError(f"no sigma found for epsilon={epsilon}, delta={delta}")
+    return sigma
 
 
 def classic_gaussian_sigma(*, epsilon: float, delta: float, sensitivity: float = 1.0) -> float:
@@ -178,8 +171,9 @@ def rdp_epsilon(*, noise_multiplier: float, releases: int, delta: float) -> floa
 def total_budget_noise_multiplier(*, epsilon: float, delta: float, releases: int) -> float:
     """Smallest noise multiplier whose RDP epsilon over ``releases`` is at most ``epsilon``.
 
-    Geometric bisection on :func:`rdp_epsilon` (decreasing in the noise multiplier) to a
-    relative width of 1e-6; the upper end is returned, so the budget is never overshot.
+    dp-accounting's ``calibrate_dp_mechanism`` on its RDP accountant (the orders and neighbouring
+    relation of :func:`rdp_epsilon`), to an absolute tolerance of 1e-7; it returns a value on
+    the private side, so the budget is never overshot.
 
     Parameters
     ----------
@@ -200,21 +194,19 @@ def total_budget_noise_multiplier(*, epsilon: float, delta: float, releases: int
     _check_delta(delta)
     _check_count("releases", releases, minimum=1)
 
-    def within(log_multiplier: float) -> bool:
-        return (
-            rdp_epsilon(noise_multiplier=math.exp(log_multiplier), releases=releases, delta=delta)
-            <= epsilon
-        )
+    def releases_at(noise_multiplier: float) -> dp_event.DpEvent:
+        return dp_event.SelfComposedDpEvent(dp_event.GaussianDpEvent(noise_multiplier), releases)
 
-    high = _bracket(within, start=0.0, step=1.0, keep_going=lambda ok: not ok)
-    low = _bracket(within, start=high, step=-1.0, keep_going=lambda ok: ok)
-    while high - low > _TOTAL_RTOL:
-        middle = 0.5 * (low + high)
-        if within(middle):
-            high = middle
-        else:
-            low = middle
-    return math.exp(high)
+    return float(
+        mechanism_calibration.calibrate_dp_mechanism(
+            rdp.RdpAccountant,
+            releases_at,
+            epsilon,
+            delta,
+            bracket_interval=mechanism_calibration.LowerEndpointAndGuess(1e-6, 1.0),
+            tol=_TOTAL_TOL,
+        )
+    )
 
 
 def planned_releases(*, num_rounds: int, fraction_train: float) -> int:
@@ -366,41 +358,50 @@ def run_calibration(cfg: UmedaConfig) -> Calibration:
 
 
 class ClientAccountant:
-    """One client's privacy ledger over the rounds it takes part in.
+    """One client's privacy ledger over the rounds it takes part in: Flower's ``RdpAccountant``.
 
-    Every release uses the calibration's noise multiplier; epsilon spent is their RDP
-    composition at ``calibration.delta``. Kept in Flower's ``context.state`` as
+    Every release composes one Gaussian event with the calibration's noise multiplier; epsilon
+    spent is their RDP composition at ``calibration.delta``. A ``"total"`` calibration sets
+    the ledger's ``max_epsilon`` to the run budget. Kept in Flower's ``context.state`` as
     :meth:`to_json`.
 
     Parameters
     ----------
     calibration : Calibration
         The run's calibration.
+    releases : int
+        Releases already spent before this ledger (a resumed run's count from the server).
 
     """
 
-    def __init__(self, calibration: Calibration) -> None:
+    def __init__(self, calibration: Calibration, *, releases: int = 0) -> None:
+        _check_count("releases", releases, minimum=0)
         self.calibration = calibration
-        self._releases = 0
+        budget = calibration.epsilon if calibration.calibration == "total" else None
+        self._ledger = RdpAccountant(_flower_config(calibration.delta, budget))
+        self._event = _flower_event(calibration.noise_multiplier)
+        if releases:
+            self._ledger.compose(self._event, count=releases)
 
     @property
     def budget(self) -> float | None:
         """The run budget epsilon (``"total"``), or ``None`` (``"per-round"``: no run budget)."""
-        return self.calibration.epsilon if self.calibration.calibration == "total" else None
+        return self._ledger.config.max_epsilon
 
     @property
     def releases(self) -> int:
         """Releases recorded so far."""
-        return self._releases
+        return self._ledger.num_releases
 
     def epsilon_spent(self) -> float:
         """Epsilon of the releases so far, composed by RDP (0 before any)."""
-        return self._epsilon_after(self._releases)
+        if not self.releases:
+            return 0.0
+        return self._ledger.get_epsilon(self.calibration.delta)
 
     def would_exceed(self) -> bool:
         """Whether one more release would pass the budget (never, without a budget)."""
-        budget = self.budget
-        return budget is not None and self._epsilon_after(self._releases + 1) > budget
+        return self.budget is not None and self._ledger.would_exceed(self._event)
 
     def spend(self) -> float:
         """Record one release and return the new epsilon spent.
@@ -414,65 +415,45 @@ class ClientAccountant:
         if self.would_exceed():
             raise BudgetExhausted(
                 f"privacy budget exhausted: this client's budget is epsilon={self.budget:g} "
-                f"at delta={self.calibration.delta:g} for the whole run; {self._releases} "
-                f"releases have spent epsilon={self.epsilon_spent():.4g} and one more would "
-                f"spend {self._epsilon_after(self._releases + 1):.4g}, so it refuses this round"
+                f"at delta={self.calibration.delta:g} for the whole run; {self.releases} "
+                f"releases have spent epsilon={self.epsilon_spent():.4g}, so it refuses one more"
             )
-        self._releases += 1
+        self._ledger.compose(self._event)
         return self.epsilon_spent()
 
     def to_json(self) -> str:
-        """The ledger as a JSON string (calibration included, to detect changes)."""
-        return json.dumps(
-            {
-                "schema": _LEDGER_SCHEMA,
-                "calibration": asdict(self.calibration),
-                "releases": self._releases,
-            },
-            sort_keys=True,
-        )
+        """The ledger as a JSON string: Flower's accountant ``state_dict()``."""
+        return json.dumps(self._ledger.state_dict(), sort_keys=True)
 
     @classmethod
     def from_json(cls, calibration: Calibration, text: str) -> ClientAccountant:
-        """Restore a ledger written by :meth:`to_json` under the same calibration.
+        """Restore a ledger written by :meth:`to_json` for the same budget and delta.
+
+        Each stored release keeps the noise multiplier it was made with, so a ledger carries
+        over a change of noise; a changed budget or delta is refused.
 
         Raises
         ------
         ValueError
-            If ``text`` is not such a ledger, or it was written under another calibration.
+            If ``text`` is not such a ledger, or its budget or delta changed.
 
         """
         try:
             state = json.loads(text)
-            schema, stored, releases = state["schema"], state["calibration"], state["releases"]
-        except (TypeError, ValueError, KeyError) as exc:
+        except (TypeError, ValueError) as exc:
             raise ValueError(f"not a privacy ledger: {text[:80]!r}") from exc
-        if schema != _LEDGER_SCHEMA:
-            raise ValueError(f"unsupported privacy ledger schema {schema!r}")
-        current = asdict(calibration)
-        if not isinstance(stored, dict) or stored != current:
-            stored = stored if isinstance(stored, dict) else {}
-            changed = ", ".join(
-                f"{f.name}: {stored.get(f.name)!r} -> {current[f.name]!r}"
-                for f in fields(Calibration)
-                if stored.get(f.name) != current[f.name]
-            )
-            raise ValueError(
-                f"the privacy calibration changed since this ledger was written ({changed}); "
-                "epsilon spent under the old noise cannot be carried over"
-            )
-        if isinstance(releases, bool) or not isinstance(releases, int) or releases < 0:
-            raise ValueError(f"privacy ledger has an invalid release count {releases!r}")
         accountant = cls(calibration)
-        accountant._releases = releases
+        if not isinstance(state, dict):
+            raise ValueError(f"not a privacy ledger: {text[:80]!r}")
+        try:
+            accountant._ledger.load_state_dict(state)
+        except ValueError as exc:
+            raise ValueError(
+                f"this privacy ledger does not fit the run (budget epsilon={accountant.budget}, "
+                f"delta={calibration.delta:g}): {exc} If the budget or delta changed since it "
+                "was written, the epsilon it spent cannot be carried over."
+            ) from exc
         return accountant
-
-    def _epsilon_after(self, releases: int) -> float:
-        return rdp_epsilon(
-            noise_multiplier=self.calibration.noise_multiplier,
-            releases=releases,
-            delta=self.calibration.delta,
-        )
 
 
 def _log_gaussian_delta(multiplier: float, epsilon: float) -> float:
@@ -485,28 +466,13 @@ def _log_gaussian_delta(multiplier: float, epsilon: float) -> float:
     return log_first + math.log(-math.expm1(log_ratio))
 
 
-def _bracket(
-    function: Callable[[float], object],
-    *,
-    start: float,
-    step: float,
-    keep_going: Callable[[object], bool],
-) -> float:
-    """Walk ``start, start + step, ...`` while ``keep_going(function(x))``; return the end."""
-    x = start
-    for _ in range(_MAX_BRACKET_STEPS):
-        if not keep_going(function(x)):
-            return x
-        x += step
-    raise ArithmeticError(f"no bracket found within {_MAX_BRACKET_STEPS} steps from {start}")
-
-
-def _flower_config(delta: float) -> PrivacyConfig:
+def _flower_config(delta: float, max_epsilon: float | None = None) -> PrivacyConfig:
     return PrivacyConfig(
         target_delta=delta,
         population_size=1,
         neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE,
         sampling_method=SamplingMethod.NO_AMPLIFICATION,
+        max_epsilon=max_epsilon,
     )
 
 
