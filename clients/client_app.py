@@ -47,6 +47,7 @@ from umeda_flwr.messages import (
 )
 from umeda_flwr.nn.model import UmedaModel, build_model, feature_seed, trained_keys
 from umeda_flwr.sampling import partition_query_reply
+from umeda_flwr.seeds import derived_generator
 from umeda_flwr.threads import use_threads
 from umeda_flwr.training import (
     TensorData,
@@ -133,8 +134,7 @@ def _train_round(
     correction, control = None, None
     if scaffold:
         correction, control = _scaffold(msg.content[SCAFFOLD_C], context, model, train_set)
-    seed = np.random.SeedSequence([cfg.seed, local.profile.partition_id, server_round])
-    generator = torch.Generator().manual_seed(int(seed.generate_state(1)[0]))
+    generator = derived_generator(cfg.seed, local.profile.partition_id, server_round)
     modalities = local.profile.sensors.modalities
     if union:
         data, modalities = _union_data(cfg, _partition(context)[1])

@@ -19,7 +19,6 @@ from __future__ import annotations
 from functools import lru_cache
 from logging import WARNING
 
-import numpy as np
 import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context, Error, Message
 from flwr.clientapp.typing import ClientAppCallable
@@ -30,6 +29,7 @@ from umeda_flwr.messages import BUDGET_EXHAUSTED, PRIOR_RELEASES, SERVER_ROUND, 
 from umeda_flwr.nn.model import kernel_keys
 from umeda_flwr.privacy.accounting import Calibration, ClientAccountant, run_calibration
 from umeda_flwr.privacy.spdp import dp_generator, privatize_update, scope_warning, signal_basis
+from umeda_flwr.seeds import derive_seed
 
 # The context.state record that holds the client's privacy ledger.
 LEDGER_RECORD = "privacy"
@@ -84,7 +84,7 @@ def privatized_state(
     bases = {k: signal_basis(received[k], p.rank) for k in kernel_keys(keys)}
     test_seed = None
     if p.seed is not None:
-        test_seed = int(np.random.SeedSequence([p.seed, *stream]).generate_state(1)[0] >> 1)
+        test_seed = derive_seed(p.seed, *stream, bits=31)
     upload = privatize_update(
         delta,
         kernel_bases=bases,

@@ -18,7 +18,6 @@ import argparse
 import time
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 
 from umeda_flwr.aggregation import modality_aware_average
@@ -34,6 +33,7 @@ from umeda_flwr.evaluation import (
     score,
 )
 from umeda_flwr.nn.model import build_model, trained_keys
+from umeda_flwr.seeds import derived_generator
 from umeda_flwr.training import predict, to_tensors, train_local
 
 
@@ -61,7 +61,6 @@ def federated_fit(
         replies = []
         for pid, client in enumerate(clients):
             model.load_state_dict(state)
-            seed = np.random.SeedSequence([cfg.seed, pid, server_round]).generate_state(1)[0]
             result = train_local(
                 model,
                 train[pid],
@@ -70,7 +69,7 @@ def federated_fit(
                 lr=cfg.round_lr(server_round),
                 locator_lr=cfg.locator_lr(server_round),
                 weight_decay=cfg.weight_decay,
-                generator=torch.Generator().manual_seed(int(seed)),
+                generator=derived_generator(cfg.seed, pid, server_round),
                 single_view=cfg.single_view,
             )
             keys = set(trained_keys(state, client.profile.sensors.modalities))

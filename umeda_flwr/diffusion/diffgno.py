@@ -19,13 +19,13 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from umeda_flwr.config import CONSENSUS, DiffusionConfig
 from umeda_flwr.diffusion.score import ScoreFn, ScoreMLP, adam, fit_score
 from umeda_flwr.diffusion.sde import VESDE
+from umeda_flwr.seeds import derived_generator
 
 __all__ = [
     "CONSENSUS",
@@ -406,8 +406,7 @@ class DiffGNOAggregator:
         )
 
     def _generator(self, stream: int, index: int) -> torch.Generator:
-        seq = np.random.SeedSequence([self.seed, stream, index])
-        return torch.Generator().manual_seed(int(seq.generate_state(1, np.uint64)[0] >> 1))
+        return derived_generator(self.seed, stream, index, bits=63)
 
     def aggregate(self, states: Tensor) -> Tensor:
         """One round: standardize, fine-tune the score model, sample the consensus, map back.

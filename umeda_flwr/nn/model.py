@@ -29,7 +29,6 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -37,6 +36,7 @@ from umeda_flwr.config import ModelConfig
 from umeda_flwr.data.types import MODALITIES, NUM_JOINTS, POINT_MODALITIES
 from umeda_flwr.nn.attention import MultiHeadAttention
 from umeda_flwr.nn.tokenizers import CsiLocator, build_tokenizer, cloud_centre
+from umeda_flwr.seeds import derive_seed
 
 KERNEL_SUFFIX = ".attn.value.weight"
 # The location head predicts in units of this many metres: rooms are metres wide, and an
@@ -268,7 +268,7 @@ def feature_seed(seed: int, redraw: str, server_round: int) -> int:
     if redraw == "fixed":
         return seed
     if redraw == "per-round":
-        return int(np.random.SeedSequence([seed, server_round]).generate_state(1)[0])
+        return derive_seed(seed, server_round)
     raise ValueError(f"feature redraw must be 'fixed' or 'per-round', got {redraw!r}")
 
 
