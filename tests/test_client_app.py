@@ -8,7 +8,7 @@ from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MessageType, M
 from clients import client_app
 from tests.test_config import pyproject_run_config
 from umeda_flwr.config import UmedaConfig
-from umeda_flwr.data.synthetic import ACTIONS
+from umeda_flwr.data.motion import ACTIONS
 from umeda_flwr.messages import BUDGET_EXHAUSTED
 from umeda_flwr.nn.model import build_model, kernel_keys
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from umeda_flwr.config import DataConfig
+from umeda_flwr.data.motion import ACTIONS
 from umeda_flwr.data.partition import (
     GLOBAL_TEST_SUBJECT_BASE,
     PROFILES,
@@ -13,7 +14,6 @@ from umeda_flwr.data.partition import (
     load_global_test,
 )
 from umeda_flwr.data.sensors import SCENE_NAMES
-from umeda_flwr.data.synthetic import ACTIONS
 
 CFG = DataConfig(samples_per_client=40, global_test_samples=32)
 

@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from umeda_flwr.data import sensors
+from umeda_flwr.data.motion import ACTIONS, JOINT_NAMES, PARENTS, animate, make_subject
 from umeda_flwr.data.sensors import (
     SCENE_NAMES,
     SCENES,
@@ -22,15 +23,7 @@ from umeda_flwr.data.sensors import (
     render_wifi_csi,
 )
 from umeda_flwr.data.sensors.wifi import _static_channel
-from umeda_flwr.data.synthetic import (
-    ACTIONS,
-    JOINT_NAMES,
-    PARENTS,
-    SensorSpec,
-    animate,
-    make_subject,
-    simulate,
-)
+from umeda_flwr.data.synthetic import SensorSpec, simulate
 from umeda_flwr.data.types import MODALITIES, SensingData
 
 ALL = SensorSpec(modalities=MODALITIES, lidar_points=128, mmwave_points=32, depth_shape=(24, 32))

@@ -8,8 +8,9 @@ import torch
 
 from umeda_flwr import metrics
 from umeda_flwr.config import WIFI_LOCATOR_LR_SCALE, ConfigError, ModelConfig, UmedaConfig
+from umeda_flwr.data.motion import ACTIONS
 from umeda_flwr.data.partition import PROFILES
-from umeda_flwr.data.synthetic import ACTIONS, simulate
+from umeda_flwr.data.synthetic import simulate
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.evaluation import Labels, scene_mean_prediction
 from umeda_flwr.nn.model import ModelOutput, SensorBatch, build_model

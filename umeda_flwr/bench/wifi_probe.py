@@ -18,8 +18,9 @@ import argparse
 import numpy as np
 import torch
 
+from umeda_flwr.data.motion import ACTIONS
 from umeda_flwr.data.sensors import SCENE_NAMES
-from umeda_flwr.data.synthetic import ACTIONS, SensorSpec, simulate
+from umeda_flwr.data.synthetic import SensorSpec, simulate
 from umeda_flwr.data.types import SensingData
 
 WIFI = SensorSpec(modalities=("wifi-csi",))

@@ -9,8 +9,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from umeda_flwr.config import UmedaConfig
+from umeda_flwr.data.motion import ACTIONS
 from umeda_flwr.data.partition import ClientData, load_client_data, load_global_test
-from umeda_flwr.data.synthetic import ACTIONS
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.evaluation import Labels
 

@@ -22,8 +22,9 @@ from functools import lru_cache
 import numpy as np
 
 from umeda_flwr.config import DataConfig
+from umeda_flwr.data.motion import ACTIONS
 from umeda_flwr.data.sensors import SCENE_NAMES
-from umeda_flwr.data.synthetic import ACTIONS, SensorSpec, simulate
+from umeda_flwr.data.synthetic import SensorSpec, simulate
 from umeda_flwr.data.types import SensingData
 
 # Sensor profiles of the three client types; type A alternates between its two.

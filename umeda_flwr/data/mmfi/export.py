@@ -19,6 +19,7 @@ from umeda_flwr.data.mmfi.layout import (
     action_label,
     id_number,
 )
+from umeda_flwr.data.motion import ACTIONS, animate, make_subject
 from umeda_flwr.data.sensors import (
     SCENES,
     render_depth,
@@ -26,15 +27,7 @@ from umeda_flwr.data.sensors import (
     render_mmwave,
     render_wifi_csi,
 )
-from umeda_flwr.data.synthetic import (
-    ACTIONS,
-    HEADING_SPREAD_RAD,
-    PACKET_RATE_HZ,
-    PACKETS,
-    SensorSpec,
-    animate,
-    make_subject,
-)
+from umeda_flwr.data.synthetic import HEADING_SPREAD_RAD, PACKET_RATE_HZ, PACKETS, SensorSpec
 from umeda_flwr.data.types import MODALITIES, NUM_JOINTS, POINT_CHANNELS, SensingData
 
 # MM-Fi action -> (simulator motion, mirrored left/right). Mirroring swaps the body's

@@ -30,9 +30,7 @@ from umeda_flwr.data.partition import (
     client_profile,
     dirichlet_rows,
 )
-from umeda_flwr.data.synthetic import (
-    SensorSpec,
-)
+from umeda_flwr.data.synthetic import SensorSpec
 from umeda_flwr.data.types import MODALITIES, SensingData
 
 # Independent random streams derived from the run seed (layout.py's is 43).

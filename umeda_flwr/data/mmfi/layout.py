@@ -22,9 +22,7 @@ else:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 from umeda_flwr.config import MMFiConfig
-from umeda_flwr.data.synthetic import (
-    SensorSpec,
-)
+from umeda_flwr.data.synthetic import SensorSpec
 from umeda_flwr.data.types import MODALITIES, NUM_JOINTS, POINT_CHANNELS, SensingData
 
 #: Every modality folder of the release, in the toolbox's order.

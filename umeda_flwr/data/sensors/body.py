@@ -29,7 +29,7 @@ CAP_RADIUS = np.array([c[3] for c in CAPSULES])
 OCCLUDERS = tuple(
     i for i, c in enumerate(CAPSULES) if c[0] in ("lower-torso", "upper-torso", "hips", "head")
 )
-# Bone lengths that define body height, as fractions of it (see synthetic.py): pelvis to
+# Bone lengths that define body height, as fractions of it (see motion.py): pelvis to
 # thorax, thigh, shank. They are rigid, so the estimate is the same in every pose.
 _HEIGHT_BONES = ((0, 7), (7, 8), (1, 2), (2, 3), (4, 5), (5, 6))
 _HEIGHT_RATIO_SUM = 0.115 + 0.165 + 2 * (0.245 + 0.246)
