@@ -30,9 +30,10 @@ def test_json_output_matches_calibrate(calibration):
         assert record[key] == pytest.approx(getattr(expected, key), rel=1e-12), key
     assert record["releases"] == 3 and record["calibration"] == calibration
     assert record["epsilon_total"] == pytest.approx(expected.epsilon_total(), rel=1e-12)
+    assert record["epsilon_total_rdp"] > record["epsilon_total"]  # the looser cross-check
     assert record["paper_sigma_valid"] is False
     if calibration == "total":
-        assert record["epsilon_total"] <= 2.0
+        assert record["epsilon_total"] == pytest.approx(2.0, rel=1e-12)
     else:
         assert record["epsilon_total"] > 2.0  # three releases compose past one release's epsilon
 

@@ -115,7 +115,8 @@ def test_a_client_whose_budget_is_spent_refuses_with_an_error_reply():
     context = _context(run_config)
     first = client_app.app(_message(run_config, 1)[0], context)
     assert first.has_content()
-    assert first.content["metrics"]["epsilon"] == pytest.approx(2.0, rel=0.02)
+    # One release of a budget of 2 reports 2.00 (RDP's conversion would say 2.17).
+    assert first.content["metrics"]["epsilon"] == pytest.approx(2.0, abs=1e-9)
     second = client_app.app(_message(run_config, 2)[0], context)
     assert second.has_error()
     assert second.error.code == BUDGET_EXHAUSTED

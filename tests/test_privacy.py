@@ -11,6 +11,8 @@ import mpmath
 import numpy as np
 import pytest
 import torch
+from dp_accounting import dp_event, pld
+from dp_accounting.gaussian_mechanism import get_epsilon_gaussian, get_sigma_gaussian
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch.overrides import TorchFunctionMode
@@ -458,11 +460,64 @@ def test_per_round_sigma_never_overshoots_delta(epsilon, log10_delta, sensitivit
 def test_total_budget_never_overshoots_and_is_tight(epsilon, log10_delta, releases):
     delta = 10.0**log10_delta
     nm = accounting.total_budget_noise_multiplier(epsilon=epsilon, delta=delta, releases=releases)
-    assert accounting.rdp_epsilon(noise_multiplier=nm, releases=releases, delta=delta) <= epsilon
+    # The guarantee itself: the composed mechanism meets delta at the budget.
+    assert accounting.gaussian_delta(sigma=nm / math.sqrt(releases), epsilon=epsilon) <= delta
+    spent = accounting.exact_epsilon(noise_multiplier=nm, releases=releases, delta=delta)
+    assert spent == pytest.approx(epsilon, rel=1e-9)
     tighter = nm * (1 - 1e-4)
     assert (
-        accounting.rdp_epsilon(noise_multiplier=tighter, releases=releases, delta=delta) > epsilon
+        accounting.exact_epsilon(noise_multiplier=tighter, releases=releases, delta=delta) > epsilon
     )
+    # k equal releases are one Gaussian mechanism with multiplier nm / sqrt(k), exactly.
+    assert _exact_epsilon(nm, releases, delta) == pytest.approx(epsilon, rel=1e-9)
+    assert nm == pytest.approx(_exact_total_multiplier(epsilon, delta, releases), rel=1e-9)
+
+
+def _exact_epsilon(noise_multiplier: float, releases: int, delta: float) -> float:
+    """Closed form: Gaussian releases compose to a Gaussian (mu-GDP, Dong, Roth & Su 2022)."""
+    return get_epsilon_gaussian(noise_multiplier / math.sqrt(releases), delta, tol=1e-13)
+
+
+def _pld_epsilon(multipliers: list[tuple[float, int]], delta: float) -> float:
+    """dp-accounting's PLD accountant: an independent, numerical composition (an upper bound)."""
+    accountant = pld.PLDAccountant(value_discretization_interval=1e-4)
+    for multiplier, count in multipliers:
+        accountant.compose(dp_event.GaussianDpEvent(multiplier), count)
+    return accountant.get_epsilon(delta)
+
+
+def _exact_total_multiplier(epsilon: float, delta: float, releases: int) -> float:
+    return math.sqrt(releases) * get_sigma_gaussian(epsilon, delta, tol=1e-13)
+
+
+@pytest.mark.parametrize(
+    ("noise_multiplier", "releases"),
+    [(0.7, 10), (1.0, 20), (1.99381244564354, 1), (2.0, 50), (5.0, 200), (10.0, 1)],
+)
+def test_composed_epsilon_is_exact_and_below_pld_and_rdp(noise_multiplier, releases):
+    ours = accounting.exact_epsilon(
+        noise_multiplier=noise_multiplier, releases=releases, delta=1e-5
+    )
+    # The closed form, checked by the 40-digit hockey-stick integral: delta(ours) = 1e-5.
+    composed = noise_multiplier / math.sqrt(releases)
+    assert _mpmath_delta(composed, ours) == pytest.approx(1e-5, rel=1e-6)
+    assert accounting.gaussian_delta(sigma=composed, epsilon=ours) <= 1e-5  # never below
+    # The PLD composes the releases one by one and bounds from above, close to it.
+    pld_eps = _pld_epsilon([(noise_multiplier, releases)], 1e-5)
+    assert ours * (1 - 1e-9) <= pld_eps <= ours * (1 + 1e-4)
+    rdp = accounting.rdp_epsilon(noise_multiplier=noise_multiplier, releases=releases, delta=1e-5)
+    assert rdp > ours  # RDP's conversion is the looser bound
+
+
+def test_one_release_at_epsilon_two_reports_two():
+    plan = accounting.calibrate(
+        epsilon=2.0, delta=1e-5, clip=1.0, calibration="per-round", releases=1
+    )
+    assert plan.epsilon_total() == pytest.approx(2.0, abs=1e-6)
+    assert plan.epsilon_total_rdp() == pytest.approx(2.1732, abs=1e-3)  # the issue's 2.17
+    ledger = ClientAccountant(plan)
+    assert ledger.spend() == pytest.approx(2.0, abs=1e-6)
+    assert ledger.epsilon_spent_rdp() == pytest.approx(plan.epsilon_total_rdp())
 
 
 # ---------------------------------------------------------------- RDP vs Opacus
@@ -485,15 +540,15 @@ def test_rdp_epsilon_agrees_with_opacus(noise_multiplier, releases):
     assert ours == pytest.approx(_opacus_epsilon(noise_multiplier, releases, 1e-5), rel=0.03)
 
 
-def test_total_budget_noise_multiplier_agrees_with_opacus():
-    from opacus.accountants.utils import get_noise_multiplier
+@pytest.mark.filterwarnings("ignore:divide by zero:RuntimeWarning")  # Opacus' log(0) at q = 1
+def test_total_budget_noise_multiplier_agrees_with_opacus_prv():
+    from opacus.accountants import PRVAccountant
 
     ours = accounting.total_budget_noise_multiplier(epsilon=2.0, delta=1e-5, releases=20)
-    theirs = get_noise_multiplier(
-        target_epsilon=2.0, target_delta=1e-5, sample_rate=1.0, steps=20, accountant="rdp"
-    )
-    assert ours == pytest.approx(theirs, rel=0.03)
-    assert _opacus_epsilon(ours, 20, 1e-5) == pytest.approx(2.0, rel=0.03)
+    prv = PRVAccountant()  # privacy random variables: an independent numerical composition
+    for _ in range(20):
+        prv.step(noise_multiplier=ours, sample_rate=1.0)
+    assert prv.get_epsilon(delta=1e-5) == pytest.approx(2.0, rel=0.01)
 
 
 def test_pinned_accounting_values():
@@ -502,12 +557,13 @@ def test_pinned_accounting_values():
         30.12663110, rel=1e-6
     )
     nm = accounting.total_budget_noise_multiplier(epsilon=2.0, delta=1e-5, releases=20)
-    assert nm == pytest.approx(9.611116, rel=1e-4)
+    assert nm == pytest.approx(8.9166003, rel=1e-6)  # sqrt(20) x the one-release sigma
     per_round = accounting.calibrate(
         epsilon=2.0, delta=1e-5, clip=1.0, calibration="per-round", releases=20
     )
     assert per_round.sigma_sig == pytest.approx(1.99381244564354, rel=1e-9)
-    assert per_round.epsilon_total() == pytest.approx(12.3483, rel=1e-4)
+    assert per_round.epsilon_total() == pytest.approx(11.524493, rel=1e-6)
+    assert per_round.epsilon_total_rdp() == pytest.approx(12.3483, rel=1e-4)
     assert accounting.rdp_epsilon(noise_multiplier=1.0, releases=0, delta=1e-5) == 0.0
 
 
@@ -545,7 +601,7 @@ def test_calibrate_per_round_and_total():
     nm = accounting.total_budget_noise_multiplier(epsilon=2.0, delta=1e-5, releases=20)
     assert total.noise_multiplier == nm
     assert total.sigma_sig == pytest.approx(0.5 * nm)
-    assert total.epsilon_total() <= 2.0
+    assert total.epsilon_total() == pytest.approx(2.0, rel=1e-12)  # the budget, exactly
     assert "whole run" in total.summary()
     assert total.sigma_sig > per_round.sigma_sig  # 20 releases need more noise than one
 
@@ -578,7 +634,7 @@ def test_client_accountant_spends_then_refuses_over_budget():
     ledger = ClientAccountant(calibration)
     assert ledger.budget == 1.0 and ledger.releases == 0 and ledger.epsilon_spent() == 0.0
     spent = [ledger.spend() for _ in range(5)]
-    assert spent == sorted(spent) and spent[0] > 0 and spent[-1] <= 1.0
+    assert spent == sorted(spent) and spent[0] > 0 and spent[-1] <= 1.0 + 1e-12
     assert ledger.would_exceed()
     with pytest.raises(BudgetExhausted, match="budget"):
         ledger.spend()
@@ -594,7 +650,7 @@ def test_per_round_accountant_has_no_budget_but_epsilon_grows():
     spent = [ledger.spend() for _ in range(10)]  # past the plan: no refusal
     assert not ledger.would_exceed()
     assert all(b > a for a, b in zip(spent, spent[1:], strict=False))
-    assert spent[0] == accounting.rdp_epsilon(
+    assert spent[0] == accounting.exact_epsilon(
         noise_multiplier=calibration.noise_multiplier, releases=1, delta=1e-5
     )
 
@@ -646,12 +702,79 @@ def test_client_accountant_carries_a_noise_change_by_composing_both():
     ledger.spend()
     moved = ClientAccountant.from_json(tight, ledger.to_json())
     moved.spend()
-    # Two releases at the loose noise and one at the tight, composed by an independent RDP sum.
+    # Two releases at the loose noise and one at the tight: one Gaussian mechanism with
+    # 1 / z^2 = sum 1 / z_i^2 (closed form); RDP checked against Opacus' independent sum.
+    multipliers = (loose.noise_multiplier,) * 2 + (tight.noise_multiplier,)
+    composed = sum(z**-2 for z in multipliers) ** -0.5
+    assert moved.releases == 3
+    assert moved.epsilon_spent() == pytest.approx(_exact_epsilon(composed, 1, delta), rel=1e-9)
+    pld_eps = _pld_epsilon([(loose.noise_multiplier, 2), (tight.noise_multiplier, 1)], delta)
+    assert moved.epsilon_spent() * (1 - 1e-9) <= pld_eps <= moved.epsilon_spent() * (1 + 1e-4)
     from opacus.accountants import RDPAccountant
 
     reference = RDPAccountant()
-    for multiplier in (loose.noise_multiplier,) * 2 + (tight.noise_multiplier,):
+    for multiplier in multipliers:
         reference.step(noise_multiplier=multiplier, sample_rate=1.0)
-    assert moved.releases == 3
-    assert moved.epsilon_spent() == pytest.approx(reference.get_epsilon(delta=delta), rel=0.03)
+    assert moved.epsilon_spent_rdp() == pytest.approx(reference.get_epsilon(delta=delta), rel=0.03)
     assert moved.epsilon_spent() < ClientAccountant(loose, releases=3).epsilon_spent()
+
+
+# ---------------------------------------------------------------- noise on the mean
+
+
+def test_mean_noise_ratio_is_the_measured_noise_on_the_mean():
+    # The issue's case: epsilon 2 per round (z 1.99), 159,297 coordinates, 12 clients.
+    ratio = spdp.mean_noise_ratio(noise_multiplier=1.99381244564354, dims=159_297, clients=12)
+    assert ratio == pytest.approx(229.7, abs=0.1)
+    # Measured: K clients each noise D coordinates; the norm of the mean's noise over C.
+    z, dims, clients, clip = 0.8, 20_000, 10, 0.5
+    g = torch.Generator().manual_seed(0)
+    noise = torch.randn(clients, dims, generator=g, dtype=torch.float64) * z * clip
+    measured = float(noise.mean(dim=0).norm()) / clip
+    expected = spdp.mean_noise_ratio(noise_multiplier=z, dims=dims, clients=clients)
+    assert measured == pytest.approx(expected, rel=0.02)
+    with pytest.raises(ValueError, match="clients"):
+        spdp.mean_noise_ratio(noise_multiplier=1.0, dims=10, clients=0)
+    with pytest.raises(ValueError, match="noise_multiplier"):
+        spdp.mean_noise_ratio(noise_multiplier=float("nan"), dims=10, clients=1)
+
+
+def _privacy_log(caplog, **privacy) -> list[str]:
+    import logging
+
+    from umeda_flwr.config import UmedaConfig
+    from umeda_flwr.nn.model import build_model
+    from umeda_flwr.server_app import log_privacy, noised_dims
+
+    cfg = UmedaConfig.from_run_config({f"privacy.{k}": v for k, v in privacy.items()})
+    model = build_model(cfg.model, num_actions=12, seed=0)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="flwr"):
+        log_privacy(cfg, noised_dims(cfg, model), 12)
+    return [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+
+
+def test_a_run_whose_noise_swamps_the_mean_is_warned_about(caplog):
+    warnings = _privacy_log(caplog, mechanism="spdp", epsilon=2.0)
+    assert any("will not learn" in w for w in warnings), warnings
+    info = [r.getMessage() for r in caplog.records if "noise on the mean" in r.getMessage()]
+    assert len(info) == 1 and "x the clip" in info[0]
+    # A huge per-round epsilon gives a small multiplier: no warning then.
+    assert not any(
+        "will not learn" in w for w in _privacy_log(caplog, mechanism="spdp", epsilon=1e4)
+    )
+
+
+def test_noised_dims_follow_the_scope():
+    from umeda_flwr.config import UmedaConfig
+    from umeda_flwr.nn.model import build_model, kernel_keys
+    from umeda_flwr.server_app import noised_dims
+
+    cfg = UmedaConfig.from_run_config({})
+    model = build_model(cfg.model, num_actions=12, seed=0)
+    weights = sum(p.numel() for p in model.parameters())
+    assert noised_dims(cfg, model) == weights
+    kernel = UmedaConfig.from_run_config({"privacy.scope": "kernel"})
+    state = model.state_dict()
+    assert noised_dims(kernel, model) == sum(state[k].numel() for k in kernel_keys(state))
+    assert 0 < noised_dims(kernel, model) < weights

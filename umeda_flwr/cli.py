@@ -82,12 +82,13 @@ def privacy_plan(
     plan = accounting.calibrate(
         epsilon=epsilon, delta=delta, clip=clip, calibration=calibration, releases=releases
     )
-    epsilon_total = plan.epsilon_total()
+    epsilon_total, epsilon_rdp = plan.epsilon_total(), plan.epsilon_total_rdp()
     paper_valid = epsilon < 1
     if as_json:
         record = {
             **asdict(plan),
             "epsilon_total": epsilon_total,
+            "epsilon_total_rdp": epsilon_rdp,
             "paper_sigma_valid": paper_valid,
             "rounds": rounds,
             "fraction": fraction,
@@ -102,7 +103,8 @@ def privacy_plan(
         f"paper sigma       {plan.paper_sigma:.6g}  (Eq. dp_calib){paper_note}",
         f"releases          {releases}  (ceil({fraction:g} * {rounds}) rounds per client)",
         f"epsilon total     {epsilon_total:.6g}  after {releases} releases at delta="
-        f"{delta:g} (RDP, no amplification by sampling)",
+        f"{delta:g} (exact composition, no amplification by sampling; RDP gives "
+        f"{epsilon_rdp:.6g})",
     ]
     typer.echo("\n".join(lines))
 

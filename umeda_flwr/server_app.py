@@ -8,6 +8,7 @@ from logging import INFO, WARNING
 from pathlib import Path
 from typing import Any
 
+import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context, MetricRecord
 from flwr.common import log
 from flwr.serverapp import Grid, ServerApp
@@ -31,7 +32,7 @@ from umeda_flwr.evaluation import merge as merge_reports
 from umeda_flwr.metering import MeteredGrid, RoundLog
 from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys
 from umeda_flwr.privacy.accounting import run_calibration
-from umeda_flwr.privacy.spdp import scope_warning
+from umeda_flwr.privacy.spdp import mean_noise_ratio, scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
 from umeda_flwr.sampling import PartitionOrderedGrid, query_partitions
 from umeda_flwr.threads import use_threads
@@ -50,10 +51,10 @@ def main(grid: Grid, context: Context) -> None:
     model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
     state = model.state_dict()
     run = RunStart.open(cfg, strategy, ArrayRecord(state))
-    log_privacy(cfg)
+    nodes_at_start = len(list(grid.get_node_ids()))
+    log_privacy(cfg, noised_dims(cfg, model), max(int(nodes_at_start * cfg.fraction_train), 1))
     round_log = RoundLog()
     evaluator = GlobalEvaluator(cfg, run.recorder, round_log)
-    nodes_at_start = len(list(grid.get_node_ids()))
     rules = rules_from_config(cfg, state, kernel_keys(state))
     result = RunStrategy(
         strategy,
@@ -172,8 +173,19 @@ def log_done(final: dict[str, Any], run_dir: Path) -> None:
     )
 
 
-def log_privacy(cfg: UmedaConfig) -> None:
-    """Say what the clients' DP noise guarantees, before round 1."""
+def noised_dims(cfg: UmedaConfig, model: torch.nn.Module) -> int:
+    """Coordinates a client noises at most: every weight, or the kernel blocks (scope kernel)."""
+    named = dict(model.named_parameters())
+    keys = kernel_keys(named) if cfg.privacy.scope == "kernel" else list(named)
+    return sum(named[k].numel() for k in keys)
+
+
+def log_privacy(cfg: UmedaConfig, dims: int, clients: int) -> None:
+    """Say what the clients' DP noise guarantees and what it does to the mean, before round 1.
+
+    ``dims`` is how many coordinates a client noises, ``clients`` how many uploads a round
+    averages; a noise on the mean larger than the clip is warned about (the run goes on).
+    """
     p = cfg.privacy
     if p.mechanism == "none":
         log(WARNING, "privacy.mechanism='none': client updates are uploaded without DP")
@@ -191,6 +203,27 @@ def log_privacy(cfg: UmedaConfig) -> None:
     warning = scope_warning(p.scope)
     if warning:
         log(WARNING, "%s", warning)
+    ratio = mean_noise_ratio(
+        noise_multiplier=calibration.noise_multiplier, dims=dims, clients=clients
+    )
+    log(
+        INFO,
+        "\tnoise on the mean of %d uploads of %d noised coordinates: %.3g x the clip "
+        "(noise multiplier x sqrt(D / K))",
+        clients,
+        dims,
+        ratio,
+    )
+    if ratio > 1:
+        log(
+            WARNING,
+            "The DP noise on each round's mean is %.3g x the clip, larger than any signal "
+            "the mean can carry (<= 1 x the clip): this run will not learn. With local noise "
+            "it takes about K >= z^2 D = %.3g clients a round, or fewer noised coordinates, "
+            "or a larger epsilon (the run goes on).",
+            ratio,
+            calibration.noise_multiplier**2 * dims,
+        )
 
 
 class GlobalEvaluator:

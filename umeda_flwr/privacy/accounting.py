@@ -8,12 +8,22 @@ private as (see :mod:`umeda_flwr.privacy.spdp`):
 - ``"per-round"``: each release is (epsilon, delta)-DP, by the exact analytic Gaussian
   mechanism (Balle & Wang 2018), for any epsilon > 0.
 - ``"total"``: epsilon is a client's budget for the whole run; the noise multiplier is the
-  smallest whose RDP composition over the planned releases stays within it.
+  smallest whose composition over the planned releases stays within it.
 
-The calibrations are dp-accounting's (``get_sigma_gaussian``, ``calibrate_dp_mechanism``), and
-a client's ledger is Flower's ``flwr.serverapp.RdpAccountant``. The client adds its noise
-itself, so the server sees each of its releases: a client's loss composes over the rounds it
-took part in, with no amplification by sampling. Adjacency is
+Releases compose exactly. Without sampling, Gaussian releases with multipliers ``z_i`` are
+together one Gaussian mechanism with ``1 / z^2 = sum 1 / z_i^2`` (Gaussian differential
+privacy, Dong, Roth & Su 2022), and dp-accounting's exact Gaussian conversion
+(``get_epsilon_gaussian``) turns that into epsilon: one release calibrated to epsilon 2
+reports 2.00, where RDP's conversion reports 2.17. RDP (:func:`rdp_epsilon`, Flower's
+``flwr.serverapp.RdpAccountant``) is the cross-check, and the tests hold the closed form to
+dp-accounting's PLD accountant, a 40-digit integral and Opacus' PRV accountant. (A PLD
+accountant gives the same to five digits but costs seconds to minutes and gigabytes at large
+epsilon; it becomes necessary once amplification by sampling is claimed, which local noise
+never may.) ``get_sigma_gaussian`` calibrates one release; a client's ledger keeps its
+releases in Flower's ``RdpAccountant`` state.
+
+The client adds its noise itself, so the server sees each of its releases: a client's loss
+composes over the rounds it took part in, with no amplification by sampling. Adjacency is
 client-level add-or-remove (the client's data vs. none); between two datasets of the same
 client (replace-one) the sensitivity is ``2 C``, i.e. the noise multiplier halves.
 """
@@ -23,10 +33,10 @@ from __future__ import annotations
 import json
 import math
 import numbers
+from collections.abc import Iterable
 from dataclasses import dataclass
 
-from dp_accounting import dp_event, mechanism_calibration, rdp
-from dp_accounting.gaussian_mechanism import get_sigma_gaussian
+from dp_accounting.gaussian_mechanism import get_epsilon_gaussian, get_sigma_gaussian
 from flwr.serverapp import (
     GaussianPrivacyEvent,
     NeighboringRelation,
@@ -37,9 +47,6 @@ from flwr.serverapp import (
 from scipy.special import log_ndtr
 
 from umeda_flwr.config import CALIBRATIONS, UmedaConfig
-
-# Absolute tolerance of the noise multiplier that a "total" calibration searches for.
-_TOTAL_TOL = 1e-7
 
 
 class BudgetExhausted(Exception):
@@ -138,10 +145,27 @@ def classic_gaussian_sigma(*, epsilon: float, delta: float, sensitivity: float =
 
 
 def rdp_epsilon(*, noise_multiplier: float, releases: int, delta: float) -> float:
-    """Epsilon after ``releases`` Gaussian releases, by Flower's ``RdpAccountant``.
+    """Epsilon after ``releases`` Gaussian releases by RDP (Flower's ``RdpAccountant``).
 
-    No subsampling: the client noises its own update, so against the server there is no
-    amplification by sampling.
+    The cross-check of :func:`exact_epsilon`, with the same arguments: looser (RDP's
+    conversion to (epsilon, delta) is not tight), never below it.
+    """
+    _check_positive("noise_multiplier", noise_multiplier)
+    _check_count("releases", releases, minimum=0)
+    _check_delta(delta)
+    if releases == 0:
+        return 0.0
+    accountant = RdpAccountant(_flower_config(delta))
+    accountant.compose(_flower_event(noise_multiplier), count=releases)
+    return accountant.get_epsilon(delta)
+
+
+def exact_epsilon(*, noise_multiplier: float, releases: int, delta: float) -> float:
+    """Epsilon after ``releases`` Gaussian releases: exact, by their Gaussian composition.
+
+    ``k`` releases with multiplier ``z`` are one Gaussian mechanism with ``z / sqrt(k)``; its
+    epsilon at ``delta`` comes from dp-accounting's exact conversion, rounded up so that it
+    is never below the true value. No subsampling, as in :func:`rdp_epsilon`.
 
     Parameters
     ----------
@@ -161,19 +185,15 @@ def rdp_epsilon(*, noise_multiplier: float, releases: int, delta: float) -> floa
     _check_positive("noise_multiplier", noise_multiplier)
     _check_count("releases", releases, minimum=0)
     _check_delta(delta)
-    if releases == 0:
-        return 0.0
-    accountant = RdpAccountant(_flower_config(delta))
-    accountant.compose(_flower_event(noise_multiplier), count=releases)
-    return accountant.get_epsilon(delta)
+    return _composed_epsilon([(noise_multiplier, releases)], delta)
 
 
 def total_budget_noise_multiplier(*, epsilon: float, delta: float, releases: int) -> float:
-    """Smallest noise multiplier whose RDP epsilon over ``releases`` is at most ``epsilon``.
+    """Smallest noise multiplier whose composed epsilon over ``releases`` is ``epsilon``.
 
-    dp-accounting's ``calibrate_dp_mechanism`` on its RDP accountant (the orders and neighbouring
-    relation of :func:`rdp_epsilon`), to an absolute tolerance of 1e-7; it returns a value on
-    the private side, so the budget is never overshot.
+    ``k`` releases with multiplier ``z`` compose to one with ``z / sqrt(k)``, so this is
+    ``sqrt(k)`` times the one-release sigma of :func:`analytic_gaussian_sigma`, nudged up
+    until the composition provably meets the budget (never overshot).
 
     Parameters
     ----------
@@ -193,20 +213,11 @@ def total_budget_noise_multiplier(*, epsilon: float, delta: float, releases: int
     _check_positive("epsilon", epsilon)
     _check_delta(delta)
     _check_count("releases", releases, minimum=1)
-
-    def releases_at(noise_multiplier: float) -> dp_event.DpEvent:
-        return dp_event.SelfComposedDpEvent(dp_event.GaussianDpEvent(noise_multiplier), releases)
-
-    return float(
-        mechanism_calibration.calibrate_dp_mechanism(
-            rdp.RdpAccountant,
-            releases_at,
-            epsilon,
-            delta,
-            bracket_interval=mechanism_calibration.LowerEndpointAndGuess(1e-6, 1.0),
-            tol=_TOTAL_TOL,
-        )
-    )
+    root = math.sqrt(releases) * analytic_gaussian_sigma(epsilon=epsilon, delta=delta)
+    multiplier, bump = root, 2.0**-52
+    while gaussian_delta(sigma=multiplier / math.sqrt(releases), epsilon=epsilon) > delta:
+        multiplier, bump = root * (1.0 + bump), 2.0 * bump
+    return multiplier
 
 
 def planned_releases(*, num_rounds: int, fraction_train: float) -> int:
@@ -269,7 +280,13 @@ class Calibration:
     paper_sigma: float
 
     def epsilon_total(self) -> float:
-        """Epsilon of one client after all planned releases, by RDP at ``delta``."""
+        """Epsilon of one client after all planned releases, exactly, at ``delta``."""
+        return exact_epsilon(
+            noise_multiplier=self.noise_multiplier, releases=self.releases, delta=self.delta
+        )
+
+    def epsilon_total_rdp(self) -> float:
+        """The same by RDP, the cross-check (looser: never below :meth:`epsilon_total`)."""
         return rdp_epsilon(
             noise_multiplier=self.noise_multiplier, releases=self.releases, delta=self.delta
         )
@@ -284,12 +301,13 @@ class Calibration:
             return (
                 f"per-round: each release is ({self.epsilon:g}, {self.delta:g})-DP (analytic "
                 f"Gaussian), {noise}; the run's {self.releases} releases compose to "
-                f"epsilon={self.epsilon_total():.4g} by RDP (client-level, against the server)"
+                f"epsilon={self.epsilon_total():.4g} exactly ({self.epsilon_total_rdp():.4g} by "
+                "RDP; client-level, against the server)"
             )
         return (
             f"total: epsilon={self.epsilon:g} at delta={self.delta:g} is each client's budget "
-            f"for the whole run of {self.releases} releases (RDP, client-level, against the "
-            f"server, no amplification by sampling), {noise}"
+            f"for the whole run of {self.releases} releases (composed exactly, client-level, "
+            f"against the server, no amplification by sampling), {noise}"
         )
 
 
@@ -307,7 +325,7 @@ def calibrate(
     clip : float
         Clipping bound ``C > 0``.
     calibration : str
-        ``"per-round"`` (analytic Gaussian per release) or ``"total"`` (RDP over the run).
+        ``"per-round"`` (analytic Gaussian per release) or ``"total"`` (composed over the run).
     releases : int
         Planned releases of one client, ``>= 1`` (see :func:`planned_releases`).
 
@@ -358,12 +376,13 @@ def run_calibration(cfg: UmedaConfig) -> Calibration:
 
 
 class ClientAccountant:
-    """One client's privacy ledger over the rounds it takes part in: Flower's ``RdpAccountant``.
+    """One client's privacy ledger over the rounds it takes part in.
 
-    Every release composes one Gaussian event with the calibration's noise multiplier; epsilon
-    spent is their RDP composition at ``calibration.delta``. A ``"total"`` calibration sets
-    the ledger's ``max_epsilon`` to the run budget. Kept in Flower's ``context.state`` as
-    :meth:`to_json`.
+    Every release records one Gaussian event with the calibration's noise multiplier in a
+    Flower ``RdpAccountant``, whose ``state_dict()`` is the ledger (kept in ``context.state``
+    as :meth:`to_json`). Epsilon spent is the exact composition of the recorded events at
+    ``calibration.delta``, and a ``"total"`` calibration's budget is checked against it; the
+    accountant's own RDP epsilon is the cross-check (:meth:`epsilon_spent_rdp`).
 
     Parameters
     ----------
@@ -394,14 +413,22 @@ class ClientAccountant:
         return self._ledger.num_releases
 
     def epsilon_spent(self) -> float:
-        """Epsilon of the releases so far, composed by RDP (0 before any)."""
+        """Epsilon of the releases so far, composed exactly (0 before any)."""
+        return _composed_epsilon(self._events(), self.calibration.delta)
+
+    def epsilon_spent_rdp(self) -> float:
+        """The same by RDP (Flower's accountant), the looser cross-check."""
         if not self.releases:
             return 0.0
         return self._ledger.get_epsilon(self.calibration.delta)
 
     def would_exceed(self) -> bool:
         """Whether one more release would pass the budget (never, without a budget)."""
-        return self.budget is not None and self._ledger.would_exceed(self._event)
+        if self.budget is None:
+            return False
+        # Decided on delta at the budget, as the calibration was: no epsilon rounding enters.
+        after = _composed_multiplier([*self._events(), (self.calibration.noise_multiplier, 1)])
+        return gaussian_delta(sigma=after, epsilon=self.budget) > self.calibration.delta
 
     def spend(self) -> float:
         """Record one release and return the new epsilon spent.
@@ -454,6 +481,33 @@ class ClientAccountant:
                 "was written, the epsilon it spent cannot be carried over."
             ) from exc
         return accountant
+
+    def _events(self) -> list[tuple[float, int]]:
+        """The recorded releases as (noise multiplier, count) pairs."""
+        compositions = self._ledger.state_dict()["compositions"]
+        return [(c["event"]["noise_multiplier"], c["count"]) for c in compositions]
+
+
+def _composed_multiplier(events: Iterable[tuple[float, int]]) -> float:
+    """The one Gaussian mechanism's multiplier, ``(sum count / z_i^2)^(-1/2)``; inf for none."""
+    precision = sum(count / multiplier**2 for multiplier, count in events)
+    return precision**-0.5 if precision > 0 else math.inf
+
+
+def _composed_epsilon(events: Iterable[tuple[float, int]], delta: float) -> float:
+    """Epsilon at ``delta`` of Gaussian releases given as (noise multiplier, count) pairs.
+
+    They compose to one Gaussian mechanism with ``1 / z^2 = sum count / z_i^2``; the epsilon
+    from dp-accounting's root find is rounded up until the exact delta formula holds.
+    """
+    multiplier = _composed_multiplier(events)
+    if multiplier == math.inf:
+        return 0.0
+    root = float(get_epsilon_gaussian(multiplier, delta, tol=1e-13))
+    epsilon, step = root, 1e-13
+    while _log_gaussian_delta(multiplier, epsilon) > math.log(delta):
+        epsilon, step = root + step, 2.0 * step
+    return epsilon
 
 
 def _log_gaussian_delta(multiplier: float, epsilon: float) -> float:

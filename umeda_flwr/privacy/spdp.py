@@ -286,6 +286,38 @@ def privatize_update(
     return PrivatizedUpdate(out, norm, norm > clip, covered)
 
 
+def mean_noise_ratio(*, noise_multiplier: float, dims: int, clients: int) -> float:
+    """Norm of the noise on the mean of ``clients`` uploads, in units of the clip ``C``.
+
+    Each of ``K`` clients adds ``N(0, (z C)^2)`` to each of ``D`` coordinates and the server
+    averages: the noise on the mean has norm about ``z C sqrt(D / K)``, while the mean of the
+    clipped updates has norm at most ``C``. So a ratio above 1 means the noise swamps any
+    signal each round. With SP-DP this is a lower bound: the ``kappa`` noise outside the
+    signal subspace comes on top (and is dropped by Diff-GNO's ``residual='drop'``).
+
+    Parameters
+    ----------
+    noise_multiplier : float
+        ``z = sigma_sig / C``, ``>= 0``.
+    dims : int
+        ``D``, the number of coordinates each client noises, ``>= 1``.
+    clients : int
+        ``K``, uploads averaged per round, ``>= 1``.
+
+    Returns
+    -------
+    float
+        ``z sqrt(D / K)``.
+
+    """
+    if not (math.isfinite(noise_multiplier) and noise_multiplier >= 0):
+        raise ValueError(f"noise_multiplier must be a finite number >= 0, got {noise_multiplier!r}")
+    for name, value in (("dims", dims), ("clients", clients)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return noise_multiplier * math.sqrt(dims / clients)
+
+
 def scope_warning(scope: str) -> str | None:
     """The warning to log loudly for a privacy scope, or ``None`` when there is none.
 
