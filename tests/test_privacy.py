@@ -756,12 +756,12 @@ def _privacy_log(caplog, **privacy) -> list[str]:
 
 def test_a_run_whose_noise_swamps_the_mean_is_warned_about(caplog):
     warnings = _privacy_log(caplog, mechanism="spdp", epsilon=2.0)
-    assert any("will not learn" in w for w in warnings), warnings
+    assert any("unlikely to learn" in w for w in warnings), warnings
     info = [r.getMessage() for r in caplog.records if "noise on the mean" in r.getMessage()]
     assert len(info) == 1 and "x the clip" in info[0]
     # A huge per-round epsilon gives a small multiplier: no warning then.
     assert not any(
-        "will not learn" in w for w in _privacy_log(caplog, mechanism="spdp", epsilon=1e4)
+        "unlikely to learn" in w for w in _privacy_log(caplog, mechanism="spdp", epsilon=1e4)
     )
 
 

@@ -218,9 +218,10 @@ def log_privacy(cfg: UmedaConfig, dims: int, clients: int) -> None:
         log(
             WARNING,
             "The DP noise on each round's mean is %.3g x the clip, larger than any signal "
-            "the mean can carry (<= 1 x the clip): this run will not learn. With local noise "
-            "it takes about K >= z^2 D = %.3g clients a round, or fewer noised coordinates, "
-            "or a larger epsilon (the run goes on).",
+            "the mean can carry (<= 1 x the clip): each update is mostly noise and the model "
+            "is unlikely to learn. With local noise it takes about K >= z^2 D = %.3g "
+            "clients a round, or fewer noised coordinates, or a larger epsilon (the run "
+            "goes on).",
             ratio,
             calibration.noise_multiplier**2 * dims,
         )
