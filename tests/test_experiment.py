@@ -364,3 +364,28 @@ def test_no_run_only_rewrites_the_summary(tmp_path):
     )
     assert FakeRunner.calls == [] and rows == []
     assert (tmp_path / "out" / "summary.csv").is_file()
+
+
+def test_comm_csv_has_rounds_and_megabytes_to_the_target(tmp_path):
+    from umeda_flwr.experiment.analysis import write_comm
+    from umeda_flwr.experiment.spec import Experiment
+
+    def record(rmse_by_round):
+        rounds = [{"round": 0, "loc_rmse_cm": 99.0, "bytes_up": 0, "bytes_down": 0}]
+        rounds += [
+            {"round": i, "loc_rmse_cm": v, "bytes_up": 1_000_000, "bytes_down": 500_000}
+            for i, v in enumerate(rmse_by_round, start=1)
+        ]
+        final = {"mpjpe_mm": 1.0, "top1": 2.0, "loc_rmse_cm": rmse_by_round[-1]}
+        return {"rounds": rounds, "final": {**final, "pa_mpjpe_mm": 3.0}}
+
+    experiment = Experiment(name="comm", folder=tmp_path, methods=[], target_loc_rmse_cm=40.0)
+    runs = {"fast": [record([60.0, 35.0, 30.0])], "never": [record([80.0, 70.0, 65.0])]}
+    paths = write_comm(experiment, runs, tmp_path)
+    assert [p.name for p in paths] == ["comm.csv", "comm.png"] and paths[1].is_file()
+    with paths[0].open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["method"] for r in rows] == ["fast", "never"]
+    assert rows[0]["rounds_to_target"] == "2" and rows[0]["mb_to_target"] == "3"
+    assert rows[1]["rounds_to_target"] == "" and rows[1]["mb_to_target"] == ""
+    assert rows[0]["rounds_run"] == "3" and rows[0]["mb_per_round"] == "1.5"

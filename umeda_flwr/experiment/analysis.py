@@ -131,12 +131,27 @@ def total_bytes(record: Mapping[str, Any], upto_round: int | None = None) -> int
 
 
 def write_summary(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
-    """``summary.csv``: :data:`SUMMARY_COLUMNS`, one row per method, floats to 4 digits."""
+    """``summary.csv``: :data:`SUMMARY_COLUMNS`, one row per method, floats to 6 digits."""
+    _write_csv(path, SUMMARY_COLUMNS, rows)
+
+
+def _write_csv(path: Path, fields: Sequence[str], rows: Iterable[Mapping[str, Any]]) -> Path:
+    """``fields`` of each row (blank where absent), floats to 6 significant digits."""
     with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS)
+        writer = csv.DictWriter(f, fieldnames=list(fields))
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: _fmt(row.get(k, "")) for k in SUMMARY_COLUMNS})
+            writer.writerow({k: _fmt(row.get(k, "")) for k in fields})
+    return path
+
+
+def _save_figure(fig: Any, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def _fmt(value: Any) -> Any:
@@ -195,10 +210,7 @@ def plot_sweep(experiment: Experiment, rows: Sequence[Mapping[str, Any]], path: 
         ax.grid(alpha=0.3)
         ax.legend()
     fig.suptitle(f"experiment {experiment.name} (global held-out set)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def rounds_to_target(record: Mapping[str, Any], target_cm: float) -> int | None:
@@ -251,17 +263,9 @@ def write_comm(
     ax.set_ylabel("global loc RMSE (cm)")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    png = out / "comm.png"
-    fig.savefig(png, dpi=100)
-    plt.close(fig)
-    csv_path = out / "comm.csv"
-    with csv_path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["method"])
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: _fmt(v) for k, v in row.items()})
-    return [csv_path, png]
+    png = _save_figure(fig, out / "comm.png")
+    fields = list(rows[0]) if rows else ["method"]
+    return [_write_csv(out / "comm.csv", fields, rows), png]
 
 
 def missing_modality_scores(
@@ -336,18 +340,9 @@ def write_missing(
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.legend()
-    fig.tight_layout()
-    png = out / "missing.png"
-    fig.savefig(png, dpi=100)
-    plt.close(fig)
-    csv_path = out / "missing.csv"
-    with csv_path.open("w", newline="") as f:
-        fields = ["method", "seed", "rate", "mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm"]
-        writer = csv.DictWriter(f, fieldnames=fields)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: _fmt(row[k]) for k in fields})
-    return [csv_path, png]
+    png = _save_figure(fig, out / "missing.png")
+    fields = ["method", "seed", "rate", "mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm"]
+    return [_write_csv(out / "missing.csv", fields, rows), png]
 
 
 __all__ = [
