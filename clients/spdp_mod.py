@@ -3,9 +3,11 @@
 Modelled on Flower's ``LocalDpMod``: the mod sits between the node and the train function,
 keeps the received global model, lets the function train, and replaces the reply's model by
 ``global + privatize(local - global)`` on the keys the client trained (its ``trained``
-record; every other key goes back exactly as received). The mechanism (SP-DP or isotropic),
-clip, noise and scope come from the run config's ``privacy.*`` keys; with
-``privacy.mechanism = "none"`` the mod passes everything through.
+record; every other key goes back exactly as received). The mechanism, clip, noise and scope
+come from the run config's ``privacy.*`` keys: SP-DP or isotropic noise (local), the clip
+alone (``central``: the server noises the sum) or ``1/sqrt(K)`` of the noise
+(``distributed``, K from the round's config); with ``privacy.mechanism = "none"`` the mod
+passes everything through.
 
 The mod owns the client's privacy ledger in ``context.state``: a round that would take the
 client past its budget is refused with an error reply (code ``BUDGET_EXHAUSTED``) before
@@ -25,10 +27,22 @@ from flwr.clientapp.typing import ClientAppCallable
 from flwr.common import log
 
 from umeda_flwr.config import UmedaConfig
-from umeda_flwr.messages import BUDGET_EXHAUSTED, PRIOR_RELEASES, SERVER_ROUND, TRAINED_RECORD
+from umeda_flwr.messages import (
+    BUDGET_EXHAUSTED,
+    PRIOR_RELEASES,
+    SERVER_ROUND,
+    SUM_CLIENTS,
+    TRAINED_RECORD,
+)
 from umeda_flwr.nn.model import kernel_keys
 from umeda_flwr.privacy.accounting import Calibration, ClientAccountant, run_calibration
-from umeda_flwr.privacy.spdp import dp_generator, privatize_update, scope_warning, signal_basis
+from umeda_flwr.privacy.spdp import (
+    client_noise,
+    dp_generator,
+    privatize_update,
+    scope_warning,
+    signal_basis,
+)
 from umeda_flwr.seeds import derive_seed
 
 # The context.state record that holds the client's privacy ledger.
@@ -59,7 +73,10 @@ def spdp_mod(msg: Message, context: Context, call_next: ClientAppCallable) -> Me
     trained = [str(k) for k in reply.content[TRAINED_RECORD]["keys"]]
     local = reply.content["arrays"].to_torch_state_dict()
     stream = (partition_id, server_round)
-    state = privatized_state(cfg, accountant.calibration, received, local, trained, stream)
+    clients = int(config.get(SUM_CLIENTS, 1))
+    state = privatized_state(
+        cfg, accountant.calibration, received, local, trained, stream, clients=clients
+    )
     reply.content["arrays"] = ArrayRecord(state)
     reply.content["metrics"]["epsilon"] = accountant.spend()
     context.state[LEDGER_RECORD] = ConfigRecord({"ledger": accountant.to_json()})
@@ -73,14 +90,18 @@ def privatized_state(
     local: dict[str, torch.Tensor],
     keys: list[str],
     stream: tuple[int, int],
+    *,
+    clients: int = 1,
 ) -> dict[str, torch.Tensor]:
     """Global + privatized (local - global) on the trained keys; untrained keys as received.
 
     ``stream`` (partition id, round) makes a test seed give every client and round its own
     reproducible noise; without a test seed the noise is seeded by the OS's CSPRNG.
+    ``clients`` is the number of uploads that share the noise of mechanism ``distributed``.
     """
     p = cfg.privacy
     delta = {k: local[k] - received[k] for k in keys}
+    mechanism, sigma = client_noise(p.mechanism, sigma_sig=calibration.sigma_sig, clients=clients)
     bases = {k: signal_basis(received[k], p.rank) for k in kernel_keys(keys)}
     test_seed = None
     if p.seed is not None:
@@ -88,10 +109,10 @@ def privatized_state(
     upload = privatize_update(
         delta,
         kernel_bases=bases,
-        mechanism=p.mechanism,
+        mechanism=mechanism,
         scope=p.scope,
         clip=p.clip,
-        sigma_sig=calibration.sigma_sig,
+        sigma_sig=sigma,
         kappa=p.kappa,
         generator=dp_generator(test_seed),
     )

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
+from logging import WARNING
 
+from flwr.common import log
 from flwr.serverapp.strategy import FedAvg, FedProx, Strategy
 
 from strategies.baselines import (
@@ -19,11 +21,13 @@ from strategies.baselines import (
     LocalStrategy,
     ScaffoldStrategy,
 )
+from strategies.private_sum import PrivateSum
 from strategies.umeda import UmedaStrategy
-from umeda_flwr.config import ConfigError, UmedaConfig
+from umeda_flwr.config import SUM_MECHANISMS, ConfigError, UmedaConfig
 from umeda_flwr.data.federation import num_actions
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
 from umeda_flwr.nn.model import build_model, kernel_keys
+from umeda_flwr.privacy.accounting import run_calibration
 
 StrategyFactory = Callable[[UmedaConfig], Strategy]
 STRATEGIES: dict[str, StrategyFactory] = {}
@@ -51,9 +55,21 @@ def _umeda(cfg: UmedaConfig) -> Strategy:
     keys = kernel_keys(build_model(cfg.model, num_actions=num_actions(cfg)).state_dict())
     diff = cfg.diffusion
     aggregator = DiffGNOAggregator.from_config(diff, len(keys) * diff.rank**2, seed=cfg.seed)
+    kernel = cfg.aggregation.kernel
+    if kernel == "diffgno" and cfg.privacy.mechanism in SUM_MECHANISMS:
+        # Diff-GNO fits a score model on each client's own state; noise on the sum leaves the
+        # server only the noised mean, which a linear rule can use as post-processing.
+        log(
+            WARNING,
+            "privacy.mechanism=%r noises the sum of the updates, so the kernel blocks are "
+            "aggregated with 'top-r-mean' (Diff-GNO's spectral projection of the mean) "
+            "instead of 'diffgno', which needs every client's own state",
+            cfg.privacy.mechanism,
+        )
+        kernel = "top-r-mean"
     return UmedaStrategy(
         kernel_keys=keys,
-        kernel_aggregation=cfg.aggregation.kernel,
+        kernel_aggregation=kernel,
         rank=diff.rank,
         eta_s=cfg.aggregation.eta_s,
         residual=cfg.aggregation.residual,
@@ -149,8 +165,54 @@ def sampling_kwargs(cfg: UmedaConfig) -> dict[str, float | int]:
     }
 
 
+# The registry's strategies whose aggregate depends on the replies only through their mean
+# update, which is what noise on the sum needs (strategies/private_sum.py).
+MEAN_STRATEGIES = (
+    "fedavg",
+    "fedprox",
+    "fedadam",
+    "umeda",
+    "umeda-no-sglt",
+    "umeda-no-diffgno",
+)
+
+
 def build_strategy(cfg: UmedaConfig) -> Strategy:
-    """The strategy that ``cfg.strategy`` names; ConfigError if it names none."""
+    """The strategy that ``cfg.strategy`` names; ConfigError if it names none.
+
+    With ``privacy.mechanism`` ``central`` or ``distributed`` it comes wrapped in
+    :class:`~strategies.private_sum.PrivateSum`.
+    """
+    strategy = _build(cfg)
+    p = cfg.privacy
+    if p.mechanism not in SUM_MECHANISMS:
+        return strategy
+    spec = cfg.strategy.strip()
+    if ":" in spec:
+        log(
+            WARNING,
+            "privacy.mechanism=%r with strategy %r: the guarantee holds only if its aggregate "
+            "depends on the replies only through their mean update",
+            p.mechanism,
+            spec,
+        )
+    else:
+        _require(
+            spec in MEAN_STRATEGIES,
+            "privacy.mechanism",
+            f"mechanism {p.mechanism!r} noises the mean update, and strategy {spec!r} "
+            f"aggregates more than that; use one of {list(MEAN_STRATEGIES)}",
+        )
+    return PrivateSum(
+        strategy,
+        mechanism=p.mechanism,
+        clip=p.clip,
+        sigma=run_calibration(cfg).sigma_sig,
+        test_seed=p.seed,
+    )
+
+
+def _build(cfg: UmedaConfig) -> Strategy:
     spec = cfg.strategy.strip()
     if ":" not in spec:
         if spec not in STRATEGIES:

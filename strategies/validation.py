@@ -39,6 +39,7 @@ from flwr.common import log
 from umeda_flwr.aggregation import array_values
 from umeda_flwr.config import NORM_ACTIONS, UmedaConfig
 from umeda_flwr.privacy.accounting import run_calibration
+from umeda_flwr.privacy.spdp import CLIP_ROUNDING
 
 # Tail of the Gaussian noise norm: an honest client's ||noise|| exceeds
 # sqrt(tr Sigma) + NOISE_TAIL * sigma_max with probability <= exp(-NOISE_TAIL**2 / 2) = e^-50.
@@ -425,15 +426,19 @@ def _few(keys: list[str]) -> str:
 
 
 def rules_from_config(
-    cfg: UmedaConfig, global_state: Mapping[str, np.ndarray], kernel_keys: Iterable[str] = ()
+    cfg: UmedaConfig,
+    global_state: Mapping[str, np.ndarray],
+    kernel_keys: Iterable[str] = (),
 ) -> ReplyRules:
     """The run's :class:`ReplyRules` from its ``validation.`` and ``privacy.`` settings.
 
-    With client DP on, an honest upload is the clipped update plus the configured noise, so
-    its norm over the clipped keys (all, or the kernel blocks with ``privacy.scope =
+    With client DP on, an honest upload is the clipped update plus the noise the client adds
+    (all of it with local noise, none with ``central``; with ``distributed`` the bound allows
+    all of it too, since a round's share ``1/sqrt(K)`` grows when fewer clients are sampled),
+    so its norm over the clipped keys (all, or the kernel blocks with ``privacy.scope =
     "kernel"``) is bounded by :func:`noise_norm_bound`; keys DP does not cover get the
-    relative bound ``validation.max-relative-update``. ``validation.max-update-norm > 0``
-    replaces the DP bound by a flat one over every key.
+    relative bound ``validation.max-relative-update``.
+    ``validation.max-update-norm > 0`` replaces the DP bound by a flat one over every key.
     """
     v, p = cfg.validation, cfg.privacy
     sizes = {
@@ -452,8 +457,11 @@ def rules_from_config(
             k: sigma * (p.kappa if p.mechanism == "spdp" and k in kernels else 1.0) for k in keys
         }
         bound = noise_norm_bound(p.clip, std, {k: sizes[k] for k in keys})
-        covered = frozenset(keys)
         name = f"clip {p.clip:g} + {p.mechanism} noise of sigma_sig {sigma:.4g}"
+        if p.mechanism == "central":  # the clients clip; the server adds the noise
+            bound = p.clip * (1 + CLIP_ROUNDING)
+            name = f"clip {p.clip:g}, central noise added by the server"
+        covered = frozenset(keys)
     return ReplyRules(
         min_valid_replies=v.min_valid_replies,
         max_update_norm=bound,

@@ -162,12 +162,13 @@ def strategy_state(strategy: Strategy) -> Any | None:
 def restore_strategy_state(strategy: Strategy, state: Any | None) -> None:
     """Load what :func:`strategy_state` returned into a freshly built ``strategy``."""
     if state is None:
-        if type(strategy).__name__ not in ("FedAvg", "FedProx"):
+        name = type(getattr(strategy, "strategy", strategy)).__name__  # a wrapper's inner one
+        if name not in ("FedAvg", "FedProx"):
             log(
                 WARNING,
                 "Resume: %s saved no server state; if it keeps any (momentum, control "
                 "variates) it restarts from zero",
-                type(strategy).__name__,
+                name,
             )
         return
     strategy.load_state_dict(state)  # type: ignore[attr-defined]

@@ -31,8 +31,13 @@ KERNEL_AGGREGATIONS = ("diffgno", "top-r-mean", "fedavg")
 RESIDUALS = ("drop", "fedavg")
 #: Consensus rules of Diff-GNO (DESIGN 3.9).
 CONSENSUS: tuple[str, ...] = ("sample", "mean-of-samples", "denoise-mean")
-#: The clients' DP mechanism, what it covers, and how its noise is calibrated.
-MECHANISMS = ("spdp", "isotropic", "none")
+#: The DP mechanism, what it covers, and how its noise is calibrated. ``spdp`` and
+#: ``isotropic`` are local noise (each client noises its own upload); ``central`` (the server
+#: adds one draw to the clipped sum) and ``distributed`` (each of K clients adds 1/sqrt(K) of
+#: it) put one mechanism's noise on the sum (docs/privacy.md).
+LOCAL_MECHANISMS = ("spdp", "isotropic")
+SUM_MECHANISMS = ("central", "distributed")
+MECHANISMS = (*LOCAL_MECHANISMS, *SUM_MECHANISMS, "none")
 SCOPES = ("all", "kernel")
 CALIBRATIONS = ("per-round", "total")
 
@@ -319,6 +324,11 @@ class PrivacyConfig:
         _check(self.rank >= 1, "privacy.rank", f"must be >= 1, got {self.rank}")
         _check(
             self.scope in SCOPES, "privacy.scope", f"must be one of {SCOPES}, got {self.scope!r}"
+        )
+        _check(
+            self.scope == "all" or self.mechanism not in SUM_MECHANISMS,
+            "privacy.scope",
+            f"mechanism {self.mechanism!r} noises the sum of whole updates; it needs scope 'all'",
         )
         _check(
             self.calibration in CALIBRATIONS,

@@ -153,7 +153,10 @@ KEY_HELP: dict[str, str] = {
         "(in (0, 1]) and run through the reverse SDE from it"
     ),
     # privacy.
-    "privacy.mechanism": "`spdp`, `isotropic` or `none` (see [privacy.md](privacy.md))",
+    "privacy.mechanism": (
+        "`spdp`, `isotropic` (local noise), `central`, `distributed` (noise on the sum) or "
+        "`none` (see [privacy.md](privacy.md))"
+    ),
     "privacy.epsilon": "per upload, or per client and run with `calibration='total'`",
     "privacy.delta": "per upload, or per client and run with `calibration='total'`",
     "privacy.clip": "clipping bound of the update",

@@ -26,6 +26,8 @@ PROXIMAL_MU = "proximal-mu"
 UNION_STEPS = "union-steps"
 # Each partition's releases recorded before a resume (list indexed by partition id).
 PRIOR_RELEASES = "privacy-prior-releases"
+# How many clients a round's noise on the sum is shared by (privacy.mechanism 'distributed').
+SUM_CLIENTS = "privacy-sum-clients"
 
 # Metric prefix of a local model's scores on the global held-out set.
 GLOBAL_PREFIX = "global-"

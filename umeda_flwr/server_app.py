@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from logging import INFO, WARNING
@@ -25,13 +26,13 @@ from umeda_flwr.checkpoint import (
     prior_releases_config,
     restore_strategy_state,
 )
-from umeda_flwr.config import UmedaConfig
+from umeda_flwr.config import SUM_MECHANISMS, UmedaConfig
 from umeda_flwr.data.federation import load_global, num_actions, training_labels
 from umeda_flwr.evaluation import Estimates, HeldOut, Report, reference_scores, score
 from umeda_flwr.evaluation import merge as merge_reports
 from umeda_flwr.metering import MeteredGrid, RoundLog
 from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys
-from umeda_flwr.privacy.accounting import run_calibration
+from umeda_flwr.privacy.accounting import exact_epsilon, run_calibration
 from umeda_flwr.privacy.spdp import mean_noise_ratio, scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
 from umeda_flwr.sampling import PartitionOrderedGrid, query_partitions
@@ -52,7 +53,8 @@ def main(grid: Grid, context: Context) -> None:
     state = model.state_dict()
     run = RunStart.open(cfg, strategy, ArrayRecord(state))
     nodes_at_start = len(list(grid.get_node_ids()))
-    log_privacy(cfg, noised_dims(cfg, model), max(int(nodes_at_start * cfg.fraction_train), 1))
+    clients = max(int(nodes_at_start * cfg.fraction_train), 1)
+    log_privacy(cfg, noised_dims(cfg, model), clients)
     round_log = RoundLog()
     evaluator = GlobalEvaluator(cfg, run.recorder, round_log)
     rules = rules_from_config(cfg, state, kernel_keys(state))
@@ -191,7 +193,11 @@ def log_privacy(cfg: UmedaConfig, dims: int, clients: int) -> None:
         log(WARNING, "privacy.mechanism='none': client updates are uploaded without DP")
         return
     calibration = run_calibration(cfg)
-    log(INFO, "Privacy (%s, scope %s): %s", p.mechanism, p.scope, calibration.summary())
+    observer = {
+        "central": "whoever sees the models, the server being trusted",
+        "distributed": "whoever sees only the sum or the models",
+    }.get(p.mechanism, "the server")
+    log(INFO, "Privacy (%s, scope %s): %s", p.mechanism, p.scope, calibration.summary(observer))
     log(
         INFO,
         "\tsigma_sig %.4g (noise multiplier %.4g); the paper's formula gives %.4g%s",
@@ -203,27 +209,42 @@ def log_privacy(cfg: UmedaConfig, dims: int, clients: int) -> None:
     warning = scope_warning(p.scope)
     if warning:
         log(WARNING, "%s", warning)
-    ratio = mean_noise_ratio(
-        noise_multiplier=calibration.noise_multiplier, dims=dims, clients=clients
-    )
+    z = calibration.noise_multiplier
+    on_sum = p.mechanism in SUM_MECHANISMS
+    if p.mechanism == "distributed":
+        log(
+            WARNING,
+            "privacy.mechanism='distributed' without secure aggregation (Flower's SecAgg+ "
+            "runs only in its legacy workflow): the server sees each upload with noise "
+            "multiplier %.4g (epsilon %.4g per upload at delta %g); the guarantee of "
+            "multiplier %.4g holds against whoever sees only the aggregate or the model",
+            z / math.sqrt(clients),
+            exact_epsilon(noise_multiplier=z / math.sqrt(clients), releases=1, delta=p.delta),
+            p.delta,
+            z,
+        )
+    ratio = mean_noise_ratio(noise_multiplier=z, dims=dims, clients=clients, on_sum=on_sum)
     log(
         INFO,
         "\tnoise on the mean of %d uploads of %d noised coordinates: %.3g x the clip "
-        "(noise multiplier x sqrt(D / K))",
+        "(noise multiplier x %s)",
         clients,
         dims,
         ratio,
+        "sqrt(D) / K, one draw on the sum" if on_sum else "sqrt(D / K)",
     )
     if ratio > 1:
+        needed = z * math.sqrt(dims) if on_sum else z**2 * dims
         log(
             WARNING,
             "The DP noise on each round's mean is %.3g x the clip, larger than any signal "
             "the mean can carry (<= 1 x the clip): each update is mostly noise and the model "
-            "is unlikely to learn. With local noise it takes about K >= z^2 D = %.3g "
-            "clients a round, or fewer noised coordinates, or a larger epsilon (the run "
-            "goes on).",
+            "is unlikely to learn. With %s it takes about %s = %.3g clients a round, or "
+            "fewer noised coordinates, or a larger epsilon (the run goes on).",
             ratio,
-            calibration.noise_multiplier**2 * dims,
+            "noise on the sum" if on_sum else "local noise",
+            "K >= z sqrt(D)" if on_sum else "K >= z^2 D",
+            needed,
         )
 
 

@@ -291,8 +291,8 @@ class Calibration:
             noise_multiplier=self.noise_multiplier, releases=self.releases, delta=self.delta
         )
 
-    def summary(self) -> str:
-        """One line saying what epsilon means and what noise it buys."""
+    def summary(self, observer: str = "the server") -> str:
+        """One line saying what epsilon means, against whom (``observer``), and its noise."""
         noise = (
             f"sigma_sig={self.sigma_sig:.4g} for clip C={self.clip:g} "
             f"(noise multiplier {self.noise_multiplier:.4g})"
@@ -302,12 +302,12 @@ class Calibration:
                 f"per-round: each release is ({self.epsilon:g}, {self.delta:g})-DP (analytic "
                 f"Gaussian), {noise}; the run's {self.releases} releases compose to "
                 f"epsilon={self.epsilon_total():.4g} exactly ({self.epsilon_total_rdp():.4g} by "
-                "RDP; client-level, against the server)"
+                f"RDP; client-level, against {observer})"
             )
         return (
             f"total: epsilon={self.epsilon:g} at delta={self.delta:g} is each client's budget "
             f"for the whole run of {self.releases} releases (composed exactly, client-level, "
-            f"against the server, no amplification by sampling), {noise}"
+            f"against {observer}, no amplification by sampling), {noise}"
         )
 
 

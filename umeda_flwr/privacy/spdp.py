@@ -47,9 +47,13 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from umeda_flwr.config import MECHANISMS, SCOPES
+from umeda_flwr.config import LOCAL_MECHANISMS, MECHANISMS, SCOPES
 
 _ORTHONORMAL_TOL = 1e-4
+#: Relative slack on a clipped update's norm as the server recomputes it: the reply carries
+#: global + update in float32, so ``reply - global`` differs from the clipped update by
+#: rounding.
+CLIP_ROUNDING = 1e-3
 
 
 def dp_generator(test_seed: int | None) -> torch.Generator:
@@ -252,7 +256,7 @@ def privatize_update(
         The upload, the pre-clip norm, whether it was clipped, the covered keys.
 
     """
-    _check_choice("mechanism", mechanism, MECHANISMS)
+    _check_choice("mechanism", mechanism, (*LOCAL_MECHANISMS, "none"))
     _check_choice("scope", scope, SCOPES)
     for key, tensor in delta.items():
         if not tensor.is_floating_point():
@@ -286,14 +290,43 @@ def privatize_update(
     return PrivatizedUpdate(out, norm, norm > clip, covered)
 
 
-def mean_noise_ratio(*, noise_multiplier: float, dims: int, clients: int) -> float:
+def client_noise(mechanism: str, *, sigma_sig: float, clients: int) -> tuple[str, float]:
+    """What one client does to its clipped upload: (the local mechanism, its noise std).
+
+    ``spdp`` and ``isotropic`` add the whole ``sigma_sig`` on the client (local noise);
+    ``central`` only clips (the trusted server adds ``N(0, sigma_sig^2)`` once to the clipped
+    sum); ``distributed`` adds ``sigma_sig / sqrt(K)``, so that the sum of ``K = clients``
+    uploads carries ``sigma_sig``. ``none``: nothing.
+
+    Returns
+    -------
+    tuple of (str, float)
+        The ``mechanism`` and ``sigma_sig`` to pass to :func:`privatize_update`.
+
+    """
+    _check_choice("mechanism", mechanism, MECHANISMS)
+    if isinstance(clients, bool) or not isinstance(clients, int) or clients < 1:
+        raise ValueError(f"clients must be an integer >= 1, got {clients!r}")
+    if mechanism == "central":
+        return "isotropic", 0.0
+    if mechanism == "distributed":
+        return "isotropic", sigma_sig / math.sqrt(clients)
+    return mechanism, sigma_sig
+
+
+def mean_noise_ratio(
+    *, noise_multiplier: float, dims: int, clients: int, on_sum: bool = False
+) -> float:
     """Norm of the noise on the mean of ``clients`` uploads, in units of the clip ``C``.
 
-    Each of ``K`` clients adds ``N(0, (z C)^2)`` to each of ``D`` coordinates and the server
-    averages: the noise on the mean has norm about ``z C sqrt(D / K)``, while the mean of the
-    clipped updates has norm at most ``C``. So a ratio above 1 means the noise swamps any
-    signal each round. With SP-DP this is a lower bound: the ``kappa`` noise outside the
-    signal subspace comes on top (and is dropped by Diff-GNO's ``residual='drop'``).
+    Local noise (``on_sum=False``): each of ``K`` clients adds ``N(0, (z C)^2)`` to each of
+    ``D`` coordinates and the server averages, so the noise on the mean has norm about
+    ``z C sqrt(D / K)``. Noise on the sum (``on_sum=True``: mechanisms ``central`` and
+    ``distributed``): one ``N(0, (z C)^2)`` per coordinate on the sum, so ``z C sqrt(D) / K``
+    on the mean. The mean of the clipped updates has norm at most ``C``, so a ratio above 1
+    means the noise swamps any signal each round. With SP-DP this is a lower bound: the
+    ``kappa`` noise outside the signal subspace comes on top (and is dropped by Diff-GNO's
+    ``residual='drop'``).
 
     Parameters
     ----------
@@ -304,10 +337,13 @@ def mean_noise_ratio(*, noise_multiplier: float, dims: int, clients: int) -> flo
     clients : int
         ``K``, uploads averaged per round, ``>= 1``.
 
+    on_sum : bool
+        Whether the noise is one draw on the sum rather than one per upload.
+
     Returns
     -------
     float
-        ``z sqrt(D / K)``.
+        ``z sqrt(D / K)``, or ``z sqrt(D) / K`` on the sum.
 
     """
     if not (math.isfinite(noise_multiplier) and noise_multiplier >= 0):
@@ -315,6 +351,8 @@ def mean_noise_ratio(*, noise_multiplier: float, dims: int, clients: int) -> flo
     for name, value in (("dims", dims), ("clients", clients)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if on_sum:
+        return noise_multiplier * math.sqrt(dims) / clients
     return noise_multiplier * math.sqrt(dims / clients)
 
 
