@@ -45,7 +45,13 @@ from umeda_flwr.messages import (
     TRAINED_RECORD,
     UNION_STEPS,
 )
-from umeda_flwr.nn.model import UmedaModel, build_model, feature_seed, trained_keys
+from umeda_flwr.nn.model import (
+    UmedaModel,
+    build_model,
+    feature_seed,
+    trainable_keys,
+    trained_keys,
+)
 from umeda_flwr.sampling import partition_query_reply
 from umeda_flwr.seeds import derived_generator
 from umeda_flwr.threads import use_threads
@@ -131,6 +137,9 @@ def _train_round(
     server_round = int(config.get(SERVER_ROUND, 0))
     received = msg.content["arrays"].to_torch_state_dict()
     model = _model(cfg, _own_model(context, keep_local) or received, server_round)
+    trainable = set(trainable_keys(model, cfg.privacy.trainable))
+    for name, param in model.named_parameters():
+        param.requires_grad_(name in trainable)  # the rest goes back exactly as received
     correction, control = None, None
     if scaffold:
         correction, control = _scaffold(msg.content[SCAFFOLD_C], context, model, train_set)
@@ -159,7 +168,7 @@ def _train_round(
         context.state[LOCAL_MODEL_RECORD] = ArrayRecord(state)
     trained = ConfigRecord(
         {
-            "keys": trained_keys(state.keys(), modalities),
+            "keys": [k for k in trained_keys(state.keys(), modalities) if k in trainable],
             "partition-id": local.profile.partition_id,
             "profile": local.profile.profile,
         }

@@ -33,6 +33,7 @@ from umeda_flwr.checkpoint import (
 )
 from umeda_flwr.config import CHECKPOINT_FILE, ConfigError, UmedaConfig
 from umeda_flwr.messages import PRIOR_RELEASES
+from umeda_flwr.nn.model import build_model
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
@@ -286,3 +287,24 @@ def test_run_strategy_offset_shifts_every_round_number():
     s.configure_evaluate(2, None, None, None)  # run round 6: the clients evaluate
     s.configure_evaluate(3, None, None, None)  # run round 7: they do not
     assert seen == [("ct", 5), ("ce", 6)]
+
+
+def test_init_from_starts_the_run_from_that_model_and_refuses_one_that_does_not_fit(tmp_path):
+    public = build_model(UmedaConfig.from_run_config(run_config()).model, num_actions=12, seed=9)
+    torch.save(public.state_dict(), tmp_path / "model.pt")
+    cfg = UmedaConfig.from_run_config(run_config(**{"init-from": str(tmp_path)}))
+    assert cfg.check_init_from() == tmp_path / "model.pt"
+    model = build_model(cfg.model, num_actions=12, seed=0)
+    server_app.load_initial_model(model, cfg.check_init_from())
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in public.state_dict().items())
+    wider = build_model(
+        UmedaConfig.from_run_config(run_config(**{"model.d-model": 32})).model, num_actions=12
+    )
+    torch.save(wider.state_dict(), tmp_path / "wide.pt")
+    with pytest.raises(ConfigError, match="init-from.*does not fit"):
+        server_app.load_initial_model(model, tmp_path / "wide.pt")
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(ConfigError, match="init-from.*cannot read"):
+        server_app.load_initial_model(model, tmp_path / "junk.pt")
+    with pytest.raises(ConfigError, match="init-from"):
+        UmedaConfig.from_run_config({"init-from": str(tmp_path / "none")}).check_init_from()

@@ -10,7 +10,7 @@ from tests.test_config import pyproject_run_config
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.motion import ACTIONS
 from umeda_flwr.messages import BUDGET_EXHAUSTED
-from umeda_flwr.nn.model import build_model, kernel_keys
+from umeda_flwr.nn.model import build_model, kernel_keys, trainable_keys, trained_keys
 
 SMALL = {
     "num-server-rounds": 2,
@@ -140,3 +140,19 @@ def test_evaluate_reports_every_metric():
     metrics = reply.content["metrics"]
     for key in ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm", "num-examples"):
         assert np.isfinite(metrics[key])
+
+
+@pytest.mark.parametrize("trainable", ["heads", "kernels+heads"])
+def test_a_client_trains_and_uploads_only_what_privacy_trainable_names(trainable):
+    run_config = _run_config(**{"privacy.trainable": trainable})
+    msg, sent = _message(run_config, 1)
+    reply = client_app.app(msg, _context(run_config, partition_id=1)).content
+    state = reply["arrays"].to_torch_state_dict()
+    trained = set(reply["trained"]["keys"])
+    model = build_model(UmedaConfig.from_run_config(run_config).model, num_actions=len(ACTIONS))
+    assert trained == set(trainable_keys(model, trainable)) & set(
+        trained_keys(state, ["lidar", "mmwave"])  # partition 1 is a type-B client
+    )
+    assert all(torch.equal(state[k], sent[k]) for k in state if k not in trained)
+    assert all(not torch.equal(state[k], sent[k]) for k in trained)
+    assert ("layers.0.attn.value.weight" in trained) == (trainable == "kernels+heads")

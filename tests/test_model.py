@@ -7,8 +7,9 @@ import torch
 from umeda_flwr.config import ModelConfig
 from umeda_flwr.data.sensors import SCENES
 from umeda_flwr.data.synthetic import wifi_frame
-from umeda_flwr.data.types import MODALITIES
+from umeda_flwr.data.types import MODALITIES, NUM_JOINTS
 from umeda_flwr.nn.model import (
+    HEADS,
     LOCATION_UNIT_M,
     OFFSET_UNIT_M,
     SensorBatch,
@@ -16,6 +17,7 @@ from umeda_flwr.nn.model import (
     feature_seed,
     frame_to_scene,
     kernel_keys,
+    trainable_keys,
     trained_keys,
 )
 from umeda_flwr.nn.tokenizers import ROI_RADIUS_M, PointTokenizer, cloud_centre
@@ -294,3 +296,21 @@ def test_state_is_plain_float32_numpy_friendly():
     state = build_model(CFG, num_actions=5).state_dict()
     assert all(v.dtype == torch.float32 for v in state.values())
     assert all(np.isfinite(v.numpy()).all() for v in state.values())
+
+
+def test_trainable_keys_are_the_readouts_and_the_kernels():
+    model = build_model(CFG, num_actions=5)
+    names = [k for k, _ in model.named_parameters()]
+    assert trainable_keys(model, "all") == names
+    heads = trainable_keys(model, "heads")
+    # Each head's readout: the last Linear of its MLP, weight and bias, and nothing else.
+    hidden = 2 * CFG.d_model
+    sizes = dict((k, p.numel()) for k, p in model.named_parameters())
+    readout = (hidden + 1) * (2 + 2 + NUM_JOINTS * 3 + 5) + (64 + 1) * 2
+    assert sum(sizes[k] for k in heads) == readout
+    assert all(k.split(".")[0] in HEADS for k in heads)
+    assert "pose_head.0.weight" not in heads and "pose_head.2.weight" in heads
+    both = trainable_keys(model, "kernels+heads")
+    assert set(both) == set(heads) | set(kernel_keys(names))
+    with pytest.raises(ValueError, match="trainable"):
+        trainable_keys(model, "encoder")

@@ -39,6 +39,8 @@ LOCAL_MECHANISMS = ("spdp", "isotropic")
 SUM_MECHANISMS = ("central", "distributed")
 MECHANISMS = (*LOCAL_MECHANISMS, *SUM_MECHANISMS, "none")
 SCOPES = ("all", "kernel")
+#: What the clients train and upload (nn/model.py, ``trainable_keys``).
+TRAINABLE = ("all", "heads", "kernels+heads")
 CALIBRATIONS = ("per-round", "total")
 
 FEATURE_REDRAW = ("fixed", "per-round")
@@ -57,6 +59,8 @@ WIFI_LOCATOR_LR_SCALE = 3.0
 NORM_ACTIONS = ("drop", "clip")
 # The file a run folder's latest checkpoint lives in (umeda_flwr/checkpoint.py writes it).
 CHECKPOINT_FILE = "checkpoint.pt"
+# The final global model a run folder keeps (umeda_flwr/results.py writes it).
+MODEL_FILE = "model.pt"
 DATASETS = ("synthetic", "mmfi")
 MMFI_PROTOCOLS = ("protocol1", "protocol2", "protocol3")
 MMFI_SPLITS = ("random", "cross-subject", "cross-scene", "manual")
@@ -310,6 +314,7 @@ class PrivacyConfig:
     scope: str = "all"
     calibration: str = "per-round"
     test_seed: int = -1
+    trainable: str = "all"
 
     def __post_init__(self) -> None:
         _check(
@@ -334,6 +339,11 @@ class PrivacyConfig:
             self.calibration in CALIBRATIONS,
             "privacy.calibration",
             f"must be one of {CALIBRATIONS}, got {self.calibration!r}",
+        )
+        _check(
+            self.trainable in TRAINABLE,
+            "privacy.trainable",
+            f"must be one of {TRAINABLE}, got {self.trainable!r}",
         )
         _check(
             self.test_seed >= -1,
@@ -410,6 +420,7 @@ class UmedaConfig:
     dataset: str = "synthetic"
     mmfi_root: str = ""
     resume: str = ""
+    init_from: str = ""
     server_threads: int = 1
     client_threads: int = 0
     data: DataConfig = field(default_factory=DataConfig)
@@ -540,6 +551,25 @@ class UmedaConfig:
             "first completed round",
         )
         return checkpoint
+
+    def check_init_from(self) -> Path | None:
+        """The ``model.pt`` that ``init-from`` names (a file or a run folder); server side only.
+
+        None without ``init-from``. Like :meth:`check_resume`, not part of ``__post_init__``:
+        the clients never read the file.
+        """
+        if not self.init_from.strip():
+            return None
+        path = Path(self.init_from).expanduser()
+        if path.is_dir():
+            path = path / MODEL_FILE
+        _check(
+            path.is_file(),
+            "init-from",
+            f"must be a model file or a run folder holding {MODEL_FILE}; {str(path)!r} does "
+            "not exist",
+        )
+        return path
 
     @classmethod
     def from_run_config(cls, run_config: Mapping[str, Any]) -> UmedaConfig:

@@ -69,6 +69,10 @@ KEY_HELP: dict[str, str] = {
     "resume": (
         "run folder (holding a `checkpoint.pt`) to continue, see [reliability.md](reliability.md)"
     ),
+    "init-from": (
+        "a `model.pt` (or a run folder holding one) the first round starts from instead of a "
+        "fresh model, e.g. a public model for private fine-tuning (see [privacy.md](privacy.md))"
+    ),
     "server-threads": (
         "torch threads of the ServerApp process (aggregation, global evaluation); 0 = torch's "
         "default"
@@ -164,6 +168,10 @@ KEY_HELP: dict[str, str] = {
     "privacy.rank": "SP-DP signal-subspace rank (<= `model.d-model`)",
     "privacy.scope": "`all` (the whole upload) or `kernel` (the paper's scope)",
     "privacy.calibration": "`per-round` or `total`",
+    "privacy.trainable": (
+        "what clients train and upload: `all`, `heads` (each task head's readout layer) or "
+        "`kernels+heads` (those and the SGLT kernel blocks)"
+    ),
     "privacy.test-seed": (
         "-1: noise from the OS's cryptographic source; N >= 0: reproducible noise"
     ),

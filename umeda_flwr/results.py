@@ -20,6 +20,7 @@ import tomli_w
 import torch
 from flwr.common.config import unflatten_dict
 
+from umeda_flwr.config import MODEL_FILE
 from umeda_flwr.evaluation import SCORES
 
 # Columns of metrics.csv, in order; results.json holds everything.
@@ -80,7 +81,7 @@ class RunRecorder:
     def finish(self, final: Mapping[str, Any], state_dict: Mapping[str, torch.Tensor]) -> None:
         """Store the final metrics and weights and draw the curves."""
         self.final = dict(final)
-        torch.save(dict(state_dict), self.run_dir / "model.pt")
+        torch.save(dict(state_dict), self.run_dir / MODEL_FILE)
         self._write()
         plot_curves(self.rounds, self.run_dir / "curves.png", final=self.final)
 

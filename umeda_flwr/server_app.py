@@ -26,12 +26,12 @@ from umeda_flwr.checkpoint import (
     prior_releases_config,
     restore_strategy_state,
 )
-from umeda_flwr.config import SUM_MECHANISMS, UmedaConfig
+from umeda_flwr.config import SUM_MECHANISMS, ConfigError, UmedaConfig
 from umeda_flwr.data.federation import load_global, num_actions, training_labels
 from umeda_flwr.evaluation import Estimates, HeldOut, Report, reference_scores, score
 from umeda_flwr.evaluation import merge as merge_reports
 from umeda_flwr.metering import MeteredGrid, RoundLog
-from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys
+from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys, trainable_keys
 from umeda_flwr.privacy.accounting import exact_epsilon, run_calibration
 from umeda_flwr.privacy.spdp import mean_noise_ratio, scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
@@ -50,6 +50,9 @@ def main(grid: Grid, context: Context) -> None:
     use_threads(cfg.server_threads)
     strategy = build_strategy(cfg)
     model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
+    initial = cfg.check_init_from()
+    if initial is not None:
+        load_initial_model(model, initial)
     state = model.state_dict()
     run = RunStart.open(cfg, strategy, ArrayRecord(state))
     nodes_at_start = len(list(grid.get_node_ids()))
@@ -175,10 +178,34 @@ def log_done(final: dict[str, Any], run_dir: Path) -> None:
     )
 
 
+def load_initial_model(model: torch.nn.Module, path: Path) -> None:
+    """Load ``init-from``'s weights into ``model``; ConfigError if they do not fit it."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # a truncated or foreign file: say which and why
+        raise ConfigError("init-from", f"cannot read {str(path)!r}: {err}") from err
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ConfigError("init-from", f"{str(path)!r} is not a state dict of tensors")
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = [k for k in own if k in state and state[k].shape != own[k].shape]
+    if missing or unexpected or shapes:
+        raise ConfigError(
+            "init-from",
+            f"{str(path)!r} does not fit this run's model (model.* keys): missing "
+            f"{missing[:3]}, unexpected {unexpected[:3]}, other shapes {shapes[:3]}",
+        )
+    model.load_state_dict(state)
+    log(INFO, "Initial global model from %s", path)
+
+
 def noised_dims(cfg: UmedaConfig, model: torch.nn.Module) -> int:
-    """Coordinates a client noises at most: every weight, or the kernel blocks (scope kernel)."""
+    """Coordinates a client noises at most: what it trains, or its kernel blocks (scope kernel)."""
     named = dict(model.named_parameters())
-    keys = kernel_keys(named) if cfg.privacy.scope == "kernel" else list(named)
+    keys = trainable_keys(model, cfg.privacy.trainable)
+    if cfg.privacy.scope == "kernel":
+        keys = kernel_keys(keys)
     return sum(named[k].numel() for k in keys)
 
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from umeda_flwr.config import ModelConfig
+from umeda_flwr.config import TRAINABLE, ModelConfig
 from umeda_flwr.data.types import MODALITIES, NUM_JOINTS, POINT_MODALITIES
 from umeda_flwr.nn.attention import MultiHeadAttention
 from umeda_flwr.nn.tokenizers import CsiLocator, build_tokenizer, cloud_centre
@@ -288,6 +288,41 @@ def build_model(cfg: ModelConfig, *, num_actions: int, seed: int = 0) -> UmedaMo
 def kernel_keys(state_keys: Iterable[str]) -> list[str]:
     """The kernel-block keys ``theta_M`` (each SGLT layer's value projection)."""
     return [k for k in state_keys if k.startswith("layers.") and k.endswith(KERNEL_SUFFIX)]
+
+
+# The task heads, each an MLP ending in one Linear readout.
+HEADS = (OFFSET_HEAD, WIFI_LOCATOR, ABSOLUTE_LOCATION_HEAD, "pose_head", "action_head")
+
+
+def readout_keys(model: nn.Module) -> list[str]:
+    """Parameter names of each task head's last Linear layer (its readout)."""
+    keys = []
+    for head in HEADS:
+        linears = [
+            name
+            for name, module in model.get_submodule(head).named_modules()
+            if isinstance(module, nn.Linear)
+        ]
+        prefix = f"{head}.{linears[-1]}."
+        keys += [k for k, _ in model.named_parameters() if k.startswith(prefix)]
+    return keys
+
+
+def trainable_keys(model: nn.Module, trainable: str) -> list[str]:
+    """The parameters clients train and upload under ``privacy.trainable``.
+
+    ``"all"``: every parameter; ``"heads"``: each task head's readout layer (a linear probe
+    on the encoder's features); ``"kernels+heads"``: those and the SGLT kernel blocks.
+    """
+    names = [k for k, _ in model.named_parameters()]
+    if trainable == "all":
+        return names
+    keep = set(readout_keys(model))
+    if trainable == "kernels+heads":
+        keep |= set(kernel_keys(names))
+    elif trainable != "heads":
+        raise ValueError(f"trainable must be one of {TRAINABLE}, got {trainable!r}")
+    return [k for k in names if k in keep]
 
 
 def trained_keys(state_keys: Iterable[str], modalities: Iterable[str]) -> list[str]:
