@@ -129,6 +129,11 @@ def test_summary_mean_and_sample_std(tmp_path):
     assert row["bytes_total_mb_mean"] == pytest.approx(6.0)
     (single,) = summarize(experiment, {"fedavg": [_record(500.0, 10.0, 60.0)]})
     assert single["mpjpe_mm_std"] == 0.0
+    # A run whose clients never evaluate (fraction-evaluate = 0) has no fed_* scores.
+    quiet = _record(500.0, 10.0, 60.0)
+    quiet["final"] = {k: v for k, v in quiet["final"].items() if not k.startswith("fed_")}
+    (row,) = summarize(experiment, {"fedavg": [quiet]})
+    assert row["fed_mpjpe_mm_mean"] == "" and row["mpjpe_mm_mean"] == pytest.approx(500.0)
 
 
 def test_local_runs_are_scored_by_their_clients_own_models():
@@ -192,6 +197,7 @@ class FakeRunner:
     """Stands in for `flwr run`: writes a results.json whose numbers depend on the seed."""
 
     calls: list[str] = []
+    configs: list[dict] = []
 
     def __init__(self, app):
         self.closed = False
@@ -204,6 +210,7 @@ class FakeRunner:
 
         config = tomllib.loads(Path(config_file).read_text())
         FakeRunner.calls.append(config["run-name"])
+        FakeRunner.configs.append(config)
         log_file.write_text("ok\n")
         if config.get("lr") == 0.5:  # a method that crashes
             return 1
@@ -276,6 +283,22 @@ def test_run_loop_resumes_forces_and_reuses(tmp_path):
     )
     assert FakeRunner.calls == []
     assert (tmp_path / "results" / "other" / "runs" / "a-seed0.json").is_file()
+
+
+def test_a_relative_init_from_is_resolved_where_the_experiment_runs(tmp_path, monkeypatch):
+    # The ServerApp runs from another folder, so `flwr run` must get an absolute path.
+    folder = _experiment_folder(tmp_path, {"a": {"init-from": "public/model.pt"}})
+    monkeypatch.chdir(tmp_path)
+    FakeRunner.configs = []
+    run_experiment(
+        load_experiment(folder),
+        tmp_path / "out",
+        app=ROOT,
+        seeds=1,
+        runner_factory=FakeRunner,
+        echo=lambda s: None,
+    )
+    assert FakeRunner.configs[0]["init-from"] == str(tmp_path / "public" / "model.pt")
 
 
 def test_a_results_folder_that_flwr_run_would_pack_is_refused(tmp_path):

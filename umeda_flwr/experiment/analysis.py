@@ -102,7 +102,9 @@ def summarize(
             row[f"{metric}_mean"], row[f"{metric}_std"] = _mean_std([s[metric] for s in scores])
         row["pa_mpjpe_mm_mean"] = _mean_std([s["pa_mpjpe_mm"] for s in scores])[0]
         for key in ("fed_mpjpe_mm", "fed_loc_rmse_cm"):
-            row[f"{key}_mean"] = _mean_std([float(r["final"][key]) for r in records])[0]
+            # Absent when the clients never evaluate (fraction-evaluate = 0): left empty.
+            fed = [r["final"].get(key) for r in records]
+            row[f"{key}_mean"] = "" if None in fed else _mean_std([float(v) for v in fed])[0]
         for key in ("mean_predictor_mpjpe_mm", "mean_predictor_loc_rmse_cm"):
             row[key] = _mean_std([float(r["final"][key]) for r in records])[0]
         row["privacy"] = privacy_label(config)
