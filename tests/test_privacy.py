@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch.overrides import TorchFunctionMode
 
+from umeda_flwr.config import UmedaConfig
 from umeda_flwr.privacy import accounting, spdp
 from umeda_flwr.privacy.accounting import BudgetExhausted, ClientAccountant
 
@@ -583,6 +584,17 @@ def test_planned_releases():
         accounting.planned_releases(num_rounds=0, fraction_train=0.5)
 
 
+def test_privacy_releases_overrides_the_planned_count():
+    base = {"num-server-rounds": 30, "fraction-train": 0.1, "privacy.calibration": "total"}
+    planned = accounting.run_calibration(UmedaConfig.from_run_config(base))
+    five = accounting.run_calibration(UmedaConfig.from_run_config({**base, "privacy.releases": 5}))
+    assert (planned.releases, five.releases) == (3, 5)
+    # Equal releases compose to multiplier z / sqrt(k): the per-upload noise grows as sqrt(k).
+    assert five.noise_multiplier / planned.noise_multiplier == pytest.approx(
+        math.sqrt(5 / 3), rel=1e-6
+    )
+
+
 def test_calibrate_per_round_and_total():
     per_round = accounting.calibrate(
         epsilon=2.0, delta=1e-5, clip=0.5, calibration="per-round", releases=20
@@ -742,7 +754,6 @@ def test_mean_noise_ratio_is_the_measured_noise_on_the_mean():
 def _privacy_log(caplog, **privacy) -> list[str]:
     import logging
 
-    from umeda_flwr.config import UmedaConfig
     from umeda_flwr.nn.model import build_model
     from umeda_flwr.server_app import log_privacy, noised_dims
 

@@ -315,6 +315,7 @@ class PrivacyConfig:
     calibration: str = "per-round"
     test_seed: int = -1
     trainable: str = "all"
+    releases: int = 0
 
     def __post_init__(self) -> None:
         _check(
@@ -339,6 +340,11 @@ class PrivacyConfig:
             self.calibration in CALIBRATIONS,
             "privacy.calibration",
             f"must be one of {CALIBRATIONS}, got {self.calibration!r}",
+        )
+        _check(
+            self.releases >= 0,
+            "privacy.releases",
+            "must be >= 0 (0 = ceil(fraction-train x num-server-rounds))",
         )
         _check(
             self.trainable in TRAINABLE,

@@ -172,6 +172,10 @@ KEY_HELP: dict[str, str] = {
         "what clients train and upload: `all`, `heads` (each task head's readout layer) or "
         "`kernels+heads` (those and the SGLT kernel blocks)"
     ),
+    "privacy.releases": (
+        "uploads one client's `total` budget is planned for; 0 = `ceil(fraction-train x "
+        "num-server-rounds)`, which random sampling exceeds for some clients (they refuse)"
+    ),
     "privacy.test-seed": (
         "-1: noise from the OS's cryptographic source; N >= 0: reproducible noise"
     ),

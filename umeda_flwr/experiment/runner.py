@@ -228,6 +228,9 @@ def _run_one(
     work.mkdir(parents=True, exist_ok=True)
     config_file = work / f"{rid}.toml"
     full = {**config, "output-dir": str(work.resolve()), "run-name": rid}
+    if str(config.get("init-from", "")).strip():
+        # Relative to where `umeda experiment` runs; the ServerApp runs elsewhere.
+        full["init-from"] = str(Path(config["init-from"]).expanduser().resolve())
     config_file.write_text(tomli_w.dumps(full))
     log_file = work / f"{rid}.log"
     start = time.monotonic()

@@ -362,16 +362,15 @@ def calibrate(
 
 
 def run_calibration(cfg: UmedaConfig) -> Calibration:
-    """The clients' noise calibration for a run (releases planned from its sampling)."""
+    """A run's calibration, for ``privacy.releases`` uploads or ``ceil(fraction x rounds)``."""
     p = cfg.privacy
     return calibrate(
         epsilon=p.epsilon,
         delta=p.delta,
         clip=p.clip,
         calibration=p.calibration,
-        releases=planned_releases(
-            num_rounds=cfg.num_server_rounds, fraction_train=cfg.fraction_train
-        ),
+        releases=p.releases
+        or planned_releases(num_rounds=cfg.num_server_rounds, fraction_train=cfg.fraction_train),
     )
 
 
