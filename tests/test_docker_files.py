@@ -7,6 +7,9 @@ them). The images themselves are not built here.
 """
 
 import re
+import shutil
+import subprocess
+import zipfile
 
 import flwr
 import pytest
@@ -16,7 +19,7 @@ from flwr.supercore.cli.flower_superexec import _parse_args as superexec_parser
 from flwr.superlink.cli.flower_superlink import _parse_args_run_superlink
 from flwr.supernode.cli.flower_supernode import _parse_args_run_supernode
 
-from tests.support import ROOT
+from tests.support import BIN, ROOT
 from umeda_flwr.deploy.certs import make_certificates, make_node_keys
 
 DOCKER = ROOT / "docker"
@@ -117,3 +120,36 @@ def test_dockerfile_builds_on_the_pinned_superexec_image_and_copies_existing_fil
 def test_edge_compose_needs_its_settings():
     with pytest.raises(KeyError, match="SUPERLINK"):
         _interpolate((DOCKER / "edge.yml").read_text(), {})
+
+
+def _fab(app, out):
+    """Build the FAB `flwr run` would ship for ``app``; its member names and size."""
+    proc = subprocess.run(
+        [str(BIN / "flwr"), "build", "--app", str(app)],
+        cwd=out,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    (fab,) = out.glob("*.fab")
+    return zipfile.ZipFile(fab).namelist(), fab.stat().st_size
+
+
+def test_the_app_bundle_is_the_code_and_builds_from_the_images_files(tmp_path):
+    # From the repository: the code only, not results/ (megabytes of run JSON once pushed
+    # the bundle past Flower's 10 MB limit).
+    (tmp_path / "repo").mkdir()
+    names, size = _fab(ROOT, tmp_path / "repo")
+    assert "umeda_flwr/server_app.py" in names and "clients/client_app.py" in names
+    assert not any(n.startswith(("results/", "docs/", "conf/", "tests/")) for n in names)
+    assert size < 2_000_000
+    # From what the Dockerfile copies (no results/, no tests/): it builds too.
+    image = tmp_path / "image"
+    image.mkdir()
+    for name in ("pyproject.toml", "README.md", "constraints.txt"):
+        shutil.copy(ROOT / name, image / name)
+    for package in ("umeda_flwr", "clients", "strategies"):
+        shutil.copytree(ROOT / package, image / package)
+    (tmp_path / "out").mkdir()
+    assert "strategies/private_sum.py" in _fab(image, tmp_path / "out")[0]

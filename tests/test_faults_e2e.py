@@ -91,6 +91,8 @@ def faulty_app(tmp_path_factory):
     project["project"]["name"] = "umeda-faults"
     project["tool"]["flwr"]["app"]["components"]["clientapp"] = "faulty_client:app"
     project["tool"].pop("setuptools", None)
+    # Its own module is the whole bundle; the project's packages come installed.
+    project["tool"]["flwr"]["app"]["fab-include"] = ["faulty_client.py"]
     with open(app / "pyproject.toml", "wb") as f:
         tomli_w.dump(project, f)
     (app / "faulty_client.py").write_text(FAULTY_CLIENT)
