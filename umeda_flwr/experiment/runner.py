@@ -108,12 +108,14 @@ def find_reusable(out: Path, config: Mapping[str, Any], supernodes: int) -> Path
 
 
 def packed_into_app(folder: Path, app: Path) -> str | None:
-    """``folder`` relative to the Flower app if ``flwr run`` would pack files in it, else None.
+    """``folder`` relative to the Flower app if ``.gitignore`` leaves it packable, else None.
 
     ``flwr run`` bundles the app folder into a FAB (Flower refuses one over 10 MB), leaving
-    out what the app's ``.gitignore`` ignores. Run folders hold weights and checkpoints,
-    so a results folder inside the app that ``.gitignore`` does not cover makes every run
-    pack the finished ones until the bundle is too big and the runs fail.
+    out what the app's ``.gitignore`` ignores. Run folders hold weights and checkpoints, so
+    a results folder inside the app that ``.gitignore`` does not cover could make every run
+    pack the finished ones until the bundle is too big. This project's bundle is now its
+    packages' ``.py`` files only (``fab-include`` in pyproject.toml), so the check is
+    conservative there: it guards apps whose bundle rules are Flower's defaults.
     """
     try:
         relative = folder.resolve().relative_to(app.resolve())
