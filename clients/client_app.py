@@ -1,7 +1,9 @@
 """ClientApp: load this node's partition, train the SGLT model locally, reply.
 
 The reply carries the full model state in one ArrayRecord (so every stock Flower strategy
-can aggregate it), the keys this client actually trained in a ConfigRecord beside it
+can aggregate it), or the part of it that the message's upload layout asks for
+(``umeda_flwr/upload.py``: only the trained keys, kernels as spectral coefficients), the
+keys this client actually trained in a ConfigRecord beside it
 (DESIGN.md 3.8), and metrics weighted by ``num-examples``. With ``privacy.mechanism`` set,
 :func:`clients.spdp_mod.spdp_mod` clips and noises the update before the reply leaves the
 node and refuses a round past the client's budget.
@@ -22,7 +24,16 @@ from logging import WARNING
 
 import numpy as np
 import torch
-from flwr.app import ArrayRecord, ConfigRecord, Context, Error, Message, MetricRecord, RecordDict
+from flwr.app import (
+    Array,
+    ArrayRecord,
+    ConfigRecord,
+    Context,
+    Error,
+    Message,
+    MetricRecord,
+    RecordDict,
+)
 from flwr.clientapp import ClientApp
 from flwr.common import log
 
@@ -66,6 +77,7 @@ from umeda_flwr.training import (
     train_local,
     train_pooled,
 )
+from umeda_flwr.upload import layout_of
 
 app = ClientApp()
 # context.state records of the baselines: the `local` client's own model, SCAFFOLD's c_i.
@@ -175,11 +187,26 @@ def _train_round(
     )
     metrics = MetricRecord({"train-loss": result.loss, "num-examples": result.num_examples})
     content = RecordDict(
-        {"arrays": ArrayRecord(state), "metrics": metrics, TRAINED_RECORD: trained}
+        {"arrays": _upload(msg, received, state), "metrics": metrics, TRAINED_RECORD: trained}
     )
     if control is not None:
         content[SCAFFOLD_DELTA_C] = ArrayRecord(control)
     return Message(content=content, reply_to=msg)
+
+
+def _upload(
+    msg: Message, received: dict[str, torch.Tensor], state: dict[str, torch.Tensor]
+) -> ArrayRecord:
+    """The reply's model: the whole state, or what the message's upload layout asks for."""
+    layout = layout_of(msg.content)
+    if layout is None:
+        return ArrayRecord(state)
+    upload = layout.encode(_numpy(received), _numpy(state))
+    return ArrayRecord({k: Array(np.ascontiguousarray(v)) for k, v in upload.items()})
+
+
+def _numpy(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    return {k: v.detach().cpu().numpy() for k, v in state.items()}
 
 
 def _evaluate_round(msg: Message, context: Context, *, keep_local: bool = False) -> Message:

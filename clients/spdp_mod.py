@@ -3,7 +3,9 @@
 Modelled on Flower's ``LocalDpMod``: the mod sits between the node and the train function,
 keeps the received global model, lets the function train, and replaces the reply's model by
 ``global + privatize(local - global)`` on the keys the client trained (its ``trained``
-record; every other key goes back exactly as received). The mechanism, clip, noise and scope
+record; every other key goes back exactly as received). With a compact upload (the
+message's upload layout, ``umeda_flwr/upload.py``) the update is measured from the layout's
+reference, so the clip and the noise apply to what is sent. The mechanism, clip, noise and scope
 come from the run config's ``privacy.*`` keys: SP-DP or isotropic noise (local), the clip
 alone (``central``: the server noises the sum) or ``1/sqrt(K)`` of the noise
 (``distributed``, K from the round's config); with ``privacy.mechanism = "none"`` the mod
@@ -44,6 +46,7 @@ from umeda_flwr.privacy.spdp import (
     signal_basis,
 )
 from umeda_flwr.seeds import derive_seed
+from umeda_flwr.upload import layout_of
 
 # The context.state record that holds the client's privacy ledger.
 LEDGER_RECORD = "privacy"
@@ -67,6 +70,12 @@ def spdp_mod(msg: Message, context: Context, call_next: ClientAppCallable) -> Me
         log(WARNING, "Client %d: %s", partition_id, reason)
         return Message(Error(code=BUDGET_EXHAUSTED, reason=reason), reply_to=msg)
     received = msg.content["arrays"].to_torch_state_dict()
+    layout = layout_of(msg.content)
+    spectral: tuple[str, ...] = ()
+    if layout is not None:  # the update is measured, clipped and noised in what is sent
+        origin = layout.reference({k: v.numpy() for k, v in received.items()})
+        received = {k: torch.from_numpy(v) for k, v in origin.items()}
+        spectral = tuple(layout.bases)
     reply = call_next(msg, context)
     if reply.has_error():
         return reply
@@ -75,7 +84,14 @@ def spdp_mod(msg: Message, context: Context, call_next: ClientAppCallable) -> Me
     stream = (partition_id, server_round)
     clients = int(config.get(SUM_CLIENTS, 1))
     state = privatized_state(
-        cfg, accountant.calibration, received, local, trained, stream, clients=clients
+        cfg,
+        accountant.calibration,
+        received,
+        local,
+        trained,
+        stream,
+        clients=clients,
+        spectral=spectral,
     )
     reply.content["arrays"] = ArrayRecord(state)
     reply.content["metrics"]["epsilon"] = accountant.spend()
@@ -92,17 +108,21 @@ def privatized_state(
     stream: tuple[int, int],
     *,
     clients: int = 1,
+    spectral: tuple[str, ...] = (),
 ) -> dict[str, torch.Tensor]:
     """Global + privatized (local - global) on the trained keys; untrained keys as received.
 
     ``stream`` (partition id, round) makes a test seed give every client and round its own
     reproducible noise; without a test seed the noise is seeded by the OS's CSPRNG.
     ``clients`` is the number of uploads that share the noise of mechanism ``distributed``.
+    In a compact upload ``received`` and ``local`` are in its layout (``umeda_flwr/upload.py``):
+    ``spectral`` names the kernel keys that hold coefficients (their origin is zero), which
+    have no SP-DP subspace (the config refuses SP-DP there).
     """
     p = cfg.privacy
     delta = {k: local[k] - received[k] for k in keys}
     mechanism, sigma = client_noise(p.mechanism, sigma_sig=calibration.sigma_sig, clients=clients)
-    bases = {k: signal_basis(received[k], p.rank) for k in kernel_keys(keys)}
+    bases = {k: signal_basis(received[k], p.rank) for k in kernel_keys(keys) if k not in spectral}
     test_seed = None
     if p.seed is not None:
         test_seed = derive_seed(p.seed, *stream, bits=31)

@@ -37,7 +37,6 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from logging import INFO, WARNING
-from typing import Any
 
 import numpy as np
 import torch
@@ -46,18 +45,20 @@ from flwr.common import log
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import Strategy
 
+from strategies.wrapper import StrategyWrapper
 from umeda_flwr.aggregation import array_values
 from umeda_flwr.config import SUM_MECHANISMS
 from umeda_flwr.messages import SUM_CLIENTS, TRAINED_RECORD
 from umeda_flwr.privacy.spdp import CLIP_ROUNDING, dp_generator
 from umeda_flwr.seeds import derive_seed
+from umeda_flwr.upload import layout_of
 
 # The server's noise stream under a test seed: (seed, CENTRAL_STREAM, round), where a client's
 # is (seed, partition id, round) and no partition id reaches 2^32.
 CENTRAL_STREAM = 2**32
 
 
-class PrivateSum(Strategy):
+class PrivateSum(StrategyWrapper):
     """``strategy`` aggregating uniformly weighted replies whose sum carries one noise draw.
 
     Parameters
@@ -84,36 +85,19 @@ class PrivateSum(Strategy):
         sigma: float,
         test_seed: int | None = None,
     ) -> None:
-        super().__init__()
+        super().__init__(strategy)
         if mechanism not in SUM_MECHANISMS:
             raise ValueError(f"mechanism must be one of {SUM_MECHANISMS}, got {mechanism!r}")
         if not (math.isfinite(clip) and clip > 0):
             raise ValueError(f"clip must be a finite number > 0, got {clip!r}")
         if not (math.isfinite(sigma) and sigma >= 0):
             raise ValueError(f"sigma must be a finite number >= 0, got {sigma!r}")
-        self.strategy = strategy
         self.mechanism = mechanism
         self.clip = clip
         self.sigma = sigma
         self.test_seed = test_seed
         self._global: dict[str, np.ndarray] | None = None
         self._sampled = 0
-
-    def __getattr__(self, name: str) -> Any:
-        # Record keys, sampling fractions and state_dict() are the inner strategy's.
-        if name == "strategy":
-            raise AttributeError(name)
-        return getattr(self.strategy, name)
-
-    @property
-    def arrayrecord_key(self) -> str:
-        """The reply record that holds the model (the inner strategy's)."""
-        return getattr(self.strategy, "arrayrecord_key", "arrays")
-
-    @property
-    def weighted_by_key(self) -> str:
-        """The metric the inner strategy weighs replies by; set to 1 in every reply."""
-        return getattr(self.strategy, "weighted_by_key", "num-examples")
 
     def summary(self) -> None:
         """Log the mechanism, then the inner strategy's summary."""
@@ -135,6 +119,9 @@ class PrivateSum(Strategy):
         """The inner strategy's messages, each told how many clients share the noise."""
         self._global = {k: array_values(v) for k, v in arrays.items()}
         messages = list(self.strategy.configure_train(server_round, arrays, config, grid))
+        layout = next((layout_of(m.content) for m in messages if m.has_content()), None)
+        if layout is not None:  # a compact upload: noise what is sent, from its origin
+            self._global = layout.reference(self._global)
         self._sampled = len(messages)
         for message in messages:
             message.content["config"][SUM_CLIENTS] = self._sampled
@@ -168,25 +155,14 @@ class PrivateSum(Strategy):
             server_round, [self._rebuilt(r, d) for r, d in zip(replies, deltas, strict=True)]
         )
 
-    def configure_evaluate(
-        self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
-    ) -> Iterable[Message]:
-        """The inner strategy's evaluation, unchanged."""
-        return self.strategy.configure_evaluate(server_round, arrays, config, grid)
-
-    def aggregate_evaluate(
-        self, server_round: int, replies: Iterable[Message]
-    ) -> MetricRecord | None:
-        """The inner strategy's evaluation, unchanged."""
-        return self.strategy.aggregate_evaluate(server_round, replies)
-
     def _delta(self, reply: Message) -> dict[str, np.ndarray]:
         """The reply's update on the keys it trained, in float64."""
         assert self._global is not None
         record = reply.content[self.arrayrecord_key]
         keys = list(record.keys())
         if TRAINED_RECORD in reply.content.config_records:
-            keys = [str(k) for k in reply.content.config_records[TRAINED_RECORD]["keys"]]
+            trained = reply.content.config_records[TRAINED_RECORD]["keys"]
+            keys = [str(k) for k in trained if str(k) in record]
         return {
             k: np.asarray(array_values(record[k]), dtype=np.float64) - self._global[k]
             for k in keys

@@ -23,11 +23,13 @@ from strategies.baselines import (
 )
 from strategies.private_sum import PrivateSum
 from strategies.umeda import UmedaStrategy
+from strategies.upload import CompactUpload
 from umeda_flwr.config import SUM_MECHANISMS, ConfigError, UmedaConfig
 from umeda_flwr.data.federation import num_actions
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
 from umeda_flwr.nn.model import build_model, kernel_keys
 from umeda_flwr.privacy.accounting import run_calibration
+from umeda_flwr.upload import run_layout
 
 StrategyFactory = Callable[[UmedaConfig], Strategy]
 STRATEGIES: dict[str, StrategyFactory] = {}
@@ -165,6 +167,10 @@ def sampling_kwargs(cfg: UmedaConfig) -> dict[str, float | int]:
     }
 
 
+# The registry's strategies whose clients send their own model or more than one model
+# record, which a compact upload (strategies/upload.py) does not describe.
+OWN_UPLOAD_STRATEGIES = ("scaffold", "local", "centralized")
+
 # The registry's strategies whose aggregate depends on the replies only through their mean
 # update, which is what noise on the sum needs (strategies/private_sum.py).
 MEAN_STRATEGIES = (
@@ -180,10 +186,24 @@ MEAN_STRATEGIES = (
 def build_strategy(cfg: UmedaConfig) -> Strategy:
     """The strategy that ``cfg.strategy`` names; ConfigError if it names none.
 
-    With ``privacy.mechanism`` ``central`` or ``distributed`` it comes wrapped in
-    :class:`~strategies.private_sum.PrivateSum`.
+    When replies hold less than the whole state (``privacy.trainable``, ``privacy.upload``)
+    it comes wrapped in :class:`~strategies.upload.CompactUpload`, and with
+    ``privacy.mechanism`` ``central`` or ``distributed`` in
+    :class:`~strategies.private_sum.PrivateSum` around that.
     """
     strategy = _build(cfg)
+    layout = run_layout(cfg, build_model(cfg.model, num_actions=num_actions(cfg)))
+    if layout is not None:
+        spec = cfg.strategy.strip()
+        _require(
+            spec not in OWN_UPLOAD_STRATEGIES,
+            "privacy.trainable" if cfg.privacy.upload == "full" else "privacy.upload",
+            f"strategy {spec!r} uploads more than the trained model (its own model or "
+            "control variates); use privacy.trainable='all' and privacy.upload='full'",
+        )
+        strategy = CompactUpload(
+            strategy, keys=layout.keys, spectral=tuple(layout.bases), rank=cfg.diffusion.rank
+        )
     p = cfg.privacy
     if p.mechanism not in SUM_MECHANISMS:
         return strategy

@@ -11,7 +11,9 @@ inner strategy's ``aggregate_*`` only the replies that pass :class:`ReplyRules`:
 - the weight ``num-examples`` missing, not a positive finite number;
 - a non-finite metric or array value;
 - a missing or unexpected array key, or an array whose shape or dtype differs from the
-  global array sent to the node (or one that cannot be decoded);
+  global array sent to the node (or one that cannot be decoded); with a compact upload
+  (``umeda_flwr/upload.py``) the keys and shapes of the layout the node was sent, and the
+  update is measured from the layout's reference (zero for spectral coefficients);
 - an update ``reply - global`` whose L2 norm is beyond the bound of :class:`ReplyRules`;
   dropped, or with ``norm_action = "clip"`` scaled back onto the bound.
 
@@ -40,6 +42,7 @@ from umeda_flwr.aggregation import array_values
 from umeda_flwr.config import NORM_ACTIONS, UmedaConfig
 from umeda_flwr.privacy.accounting import run_calibration
 from umeda_flwr.privacy.spdp import CLIP_ROUNDING
+from umeda_flwr.upload import UploadLayout, layout_of
 
 # Tail of the Gaussian noise norm: an honest client's ||noise|| exceeds
 # sqrt(tr Sigma) + NOISE_TAIL * sigma_max with probability <= exp(-NOISE_TAIL**2 / 2) = e^-50.
@@ -203,6 +206,9 @@ class ReplyValidator:
             record = sent.arrays.get(self.arrayrecord_key)
             if record is not None:
                 self._reference = {k: array_values(v) for k, v in record.items()}
+                layout = _layout(messages)
+                if layout is not None:  # replies hold the layout's keys, updates from its origin
+                    self._reference = layout.reference(self._reference)
         return messages
 
     def filter(self, server_round: int, phase: str, replies: Iterable[Message]) -> list[Message]:
@@ -372,6 +378,14 @@ def _check_arrays(
         if value.dtype.kind in "fc" and not np.isfinite(value).all():
             bad = int(value.size - np.isfinite(value).sum())
             return NON_FINITE, f"{bad} non-finite value(s) in array '{key}'"
+    return None
+
+
+def _layout(messages: list[Message]) -> UploadLayout | None:
+    """The upload layout the round's train messages ask for (one for all), or None."""
+    for m in messages:
+        if m.has_content():
+            return layout_of(m.content)
     return None
 
 

@@ -94,7 +94,7 @@ def test_config_is_a_leaf_and_the_math_imports_without_flower():
         import umeda_flwr.aggregation, umeda_flwr.config, umeda_flwr.data.federation
         import umeda_flwr.data.motion, umeda_flwr.data.sensors, umeda_flwr.data.synthetic
         import umeda_flwr.diffusion.diffgno, umeda_flwr.evaluation, umeda_flwr.nn.model
-        import umeda_flwr.privacy.spdp, umeda_flwr.seeds, umeda_flwr.training
+        import umeda_flwr.privacy.spdp, umeda_flwr.seeds, umeda_flwr.training, umeda_flwr.upload
         assert "flwr" not in sys.modules
         print("ok")
         """

@@ -41,6 +41,9 @@ MECHANISMS = (*LOCAL_MECHANISMS, *SUM_MECHANISMS, "none")
 SCOPES = ("all", "kernel")
 #: What the clients train and upload (nn/model.py, ``trainable_keys``).
 TRAINABLE = ("all", "heads", "kernels+heads")
+#: What a reply holds of each SGLT kernel block (umeda_flwr/upload.py): the block, or its
+#: rank-r spectral coefficients in the global kernel's bases (r = diffusion.rank).
+UPLOADS = ("full", "spectral")
 CALIBRATIONS = ("per-round", "total")
 
 FEATURE_REDRAW = ("fixed", "per-round")
@@ -316,6 +319,7 @@ class PrivacyConfig:
     test_seed: int = -1
     trainable: str = "all"
     releases: int = 0
+    upload: str = "full"
 
     def __post_init__(self) -> None:
         _check(
@@ -351,6 +355,29 @@ class PrivacyConfig:
             "privacy.trainable",
             f"must be one of {TRAINABLE}, got {self.trainable!r}",
         )
+        _check(
+            self.upload in UPLOADS,
+            "privacy.upload",
+            f"must be one of {UPLOADS}, got {self.upload!r}",
+        )
+        if self.upload == "spectral":
+            _check(
+                self.trainable != "heads",
+                "privacy.upload",
+                "'spectral' sends the kernel blocks as coefficients, and privacy.trainable="
+                "'heads' does not train them; use 'all' or 'kernels+heads'",
+            )
+            _check(
+                self.mechanism != "spdp",
+                "privacy.upload",
+                "'spectral' sends only the kernels' signal subspace, where SP-DP's noise is "
+                "isotropic; use privacy.mechanism='isotropic' (the same noise on what is sent)",
+            )
+            _check(
+                self.scope == "all",
+                "privacy.upload",
+                "'spectral' needs privacy.scope='all' (the clip covers the whole upload)",
+            )
         _check(
             self.test_seed >= -1,
             "privacy.test-seed",
@@ -489,6 +516,12 @@ class UmedaConfig:
             self.privacy.rank <= self.model.d_model,
             "privacy.rank",
             f"{self.privacy.rank} exceeds the kernel size model.d-model={self.model.d_model}",
+        )
+        _check(
+            self.privacy.upload != "spectral" or self.aggregation.residual == "drop",
+            "aggregation.residual",
+            "'fedavg' averages the kernels' out-of-subspace part, which privacy.upload="
+            "'spectral' does not send; use 'drop'",
         )
         _check(
             self.validation.min_valid_replies <= self.min_available_nodes,

@@ -172,6 +172,12 @@ KEY_HELP: dict[str, str] = {
         "what clients train and upload: `all`, `heads` (each task head's readout layer) or "
         "`kernels+heads` (those and the SGLT kernel blocks)"
     ),
+    "privacy.upload": (
+        "what a reply holds of each SGLT kernel block: `full`, or `spectral`, its rank-r "
+        "coefficients `U_r^T dM W_r` in the global kernel's top-r bases (r = "
+        "`diffusion.rank`; what Diff-GNO aggregates); the clip and the noise apply to what "
+        "is sent"
+    ),
     "privacy.releases": (
         "uploads one client's `total` budget is planned for; 0 = `ceil(fraction-train x "
         "num-server-rounds)`, which random sampling exceeds for some clients (they refuse)"

@@ -20,6 +20,12 @@ CLIENT_RECORD = "client"
 SCAFFOLD_C = "scaffold-c"
 SCAFFOLD_DELTA_C = "scaffold-delta-c"
 
+# Records of a train message beside "arrays" and "config" when the reply is not the whole
+# state (umeda_flwr/upload.py): the keys to send back and the kernels sent as spectral
+# coefficients (a ConfigRecord), and the bases to compress them with (an ArrayRecord).
+UPLOAD_RECORD = "upload"
+UPLOAD_BASES = "upload-bases"
+
 # Train config keys the server sends.
 SERVER_ROUND = "server-round"
 PROXIMAL_MU = "proximal-mu"

@@ -9,6 +9,7 @@ from logging import INFO, WARNING
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context, MetricRecord
 from flwr.common import log
@@ -38,6 +39,7 @@ from umeda_flwr.results import RunRecorder, create_run_dir
 from umeda_flwr.sampling import PartitionOrderedGrid, query_partitions
 from umeda_flwr.threads import use_threads
 from umeda_flwr.training import predict, to_tensors
+from umeda_flwr.upload import run_layout
 
 app = ServerApp()
 GLOBAL_METRICS = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
@@ -60,7 +62,9 @@ def main(grid: Grid, context: Context) -> None:
     log_privacy(cfg, noised_dims(cfg, model), clients)
     round_log = RoundLog()
     evaluator = GlobalEvaluator(cfg, run.recorder, round_log)
-    rules = rules_from_config(cfg, state, kernel_keys(state))
+    layout = run_layout(cfg, model)
+    reference = state if layout is None else layout.reference(_numpy(state))
+    rules = rules_from_config(cfg, reference, kernel_keys(state))
     result = RunStrategy(
         strategy,
         num_rounds=cfg.num_server_rounds,
@@ -201,12 +205,21 @@ def load_initial_model(model: torch.nn.Module, path: Path) -> None:
 
 
 def noised_dims(cfg: UmedaConfig, model: torch.nn.Module) -> int:
-    """Coordinates a client noises at most: what it trains, or its kernel blocks (scope kernel)."""
+    """Coordinates a client noises at most: what it trains, or its kernel blocks (scope kernel).
+
+    A spectral upload sends each kernel block as ``diffusion.rank ** 2`` coefficients.
+    """
     named = dict(model.named_parameters())
     keys = trainable_keys(model, cfg.privacy.trainable)
+    kernels = set(kernel_keys(keys))
     if cfg.privacy.scope == "kernel":
-        keys = kernel_keys(keys)
-    return sum(named[k].numel() for k in keys)
+        keys = list(kernels)
+    spectral = kernels if cfg.privacy.upload == "spectral" else set()
+    return sum(cfg.diffusion.rank**2 if k in spectral else named[k].numel() for k in keys)
+
+
+def _numpy(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    return {k: v.detach().cpu().numpy() for k, v in state.items()}
 
 
 def log_privacy(cfg: UmedaConfig, dims: int, clients: int) -> None:
