@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import random
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from logging import INFO, WARNING
 
 from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord
@@ -58,6 +58,8 @@ class RunStrategy(Strategy):
         the run's round ``i + offset``.
     round_log : RoundLog, optional
         Where the round's observations go; a fresh one if None.
+    partitions : mapping of int to int, optional
+        Node ID -> partition ID, to name dropped replies by partition (``ReplyValidator``).
 
     """
 
@@ -71,6 +73,7 @@ class RunStrategy(Strategy):
         evaluate_every: int = 1,
         offset: int = 0,
         round_log: RoundLog | None = None,
+        partitions: Mapping[int, int] | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(strategy, Strategy):
@@ -92,6 +95,7 @@ class RunStrategy(Strategy):
             arrayrecord_key=getattr(strategy, "arrayrecord_key", "arrays"),
             weighted_by_key=getattr(strategy, "weighted_by_key", "num-examples"),
             on_drop=self._record_drop,
+            partitions=partitions,
         )
 
     def evaluates(self, run_round: int) -> bool:

@@ -170,6 +170,10 @@ class ReplyValidator:
         The strategy's record name of the model and its weight metric.
     on_drop : callable, optional
         Called with every :class:`Drop` (e.g. to record it in the round's results).
+    partitions : mapping of int to int, optional
+        Node ID -> partition ID as the nodes reported them before round 1
+        (``umeda_flwr.sampling.query_partitions``), so that a node whose first reply is an
+        error is named by its partition too; replies that carry their partition add to it.
 
     """
 
@@ -180,6 +184,7 @@ class ReplyValidator:
         arrayrecord_key: str = "arrays",
         weighted_by_key: str = "num-examples",
         on_drop: Callable[[Drop], None] | None = None,
+        partitions: Mapping[int, int] | None = None,
     ) -> None:
         self.rules = rules
         self.arrayrecord_key = arrayrecord_key
@@ -188,7 +193,7 @@ class ReplyValidator:
         #: Drops of the last ``filter`` call.
         self.drops: list[Drop] = []
         self._sent: dict[str, _Sent] = {}
-        self._partitions: dict[int, int] = {}
+        self._partitions: dict[int, int] = dict(partitions or {})
         self._reference: dict[str, np.ndarray] | None = None
 
     def expect(self, phase: str, messages: Iterable[Message]) -> list[Message]:

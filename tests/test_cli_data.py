@@ -62,13 +62,18 @@ def test_inspect_reports_every_flaw_with_its_file(tmp_path):
     assert summary["skipped_frames"] == 1
     assert summary["unreadable_frames"] == 1
     assert summary["repaired_values"] == 2
-    assert len(summary["problems"]) == 1 and str(broken) in summary["problems"][0]
+    zero = seq / "lidar" / "frame002.bin"
+    assert summary["problems"] == [
+        f"{zero}: zero-byte file, frame skipped",
+        *[p for p in summary["problems"] if str(broken) in p],
+    ]
+    assert len(summary["problems"]) == 2
 
     text = _inspect(tmp_path)
     assert text.exit_code == 0
     assert "frames       2 usable" in text.stdout
     assert "repaired     2 non-finite CSI values" in text.stdout
-    assert str(broken) in text.stdout
+    assert str(broken) in text.stdout and f"{zero}: zero-byte file" in text.stdout
 
 
 def test_inspect_exits_1_on_what_is_not_an_mmfi_tree(tmp_path):

@@ -28,6 +28,7 @@ from flwr.clientapp import ClientApp
 from clients import client_app as real
 
 app = ClientApp()
+app.query()(real.report_partition)  # the server learns every node's partition first
 FAULTS = {2: "nan", 3: "shape", 4: "crash", 5: "scaled"}
 
 
@@ -121,7 +122,8 @@ def test_run_with_faulty_nodes_drops_each_and_keeps_learning(flwr_env, faulty_ap
         train = [who for r, phase, who in drops if r == rnd and phase == "train"]
         assert any("(partition 2): 1 non-finite value(s) in array" in w for w in train), log
         assert any("(partition 3): array 'pose_head.2.weight' has shape" in w for w in train), log
-        assert any("error reply" in w and "injected crash" in w for w in train), log
+        # A node that crashes before it ever replied is named by its partition too.
+        assert any("(partition 4): error reply" in w and "injected crash" in w for w in train)
         assert any("(partition 5): update norm" in w for w in train), log
         assert len(train) == 4, train
         evaluate = [who for r, phase, who in drops if r == rnd and phase == "evaluate"]

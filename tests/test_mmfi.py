@@ -248,7 +248,9 @@ def test_zero_byte_frames_are_skipped_and_counted(flawed):
     assert list(reader.usable_frames(seq, ("wifi-csi",))) == list(range(6))
     assert reader.report.skipped_frames == 1
     data = reader.sequence(seq, SensorSpec(("wifi-csi", "lidar")))
-    assert len(data) == 5 and reader.report.problems == []
+    assert len(data) == 5
+    zero = flawed / "E01/S01/A01/lidar/frame003.bin"
+    assert reader.report.problems == [f"{zero}: zero-byte file, frame skipped"]
 
 
 def test_csi_inf_and_nan_are_repaired_the_toolbox_way(flawed):
@@ -322,6 +324,8 @@ def test_inspect_counts_frames_repairs_and_problems(flawed):
     assert summary["repaired_values"] == 2
     problems = "\n".join(summary["problems"])
     assert "E01/S01/A02/ground_truth.npy: missing ground truth" in problems
+    for name in ("lidar/frame001.bin", "wifi-csi/frame001.mat"):  # both zero-byte files named
+        assert f"{flawed / 'E01/S01/A01' / name}: zero-byte file, frame skipped" in problems
     with pytest.raises(mmfi.NotMMFiTreeError):
         mmfi.inspect_tree(flawed / "E01")
 

@@ -165,6 +165,17 @@ def test_missing_reply_of_an_asked_node_is_logged_with_its_partition(caplog):
     ]
 
 
+def test_a_node_that_crashes_before_its_first_reply_is_named_by_its_queried_partition():
+    # The ServerApp's partition query before round 1 told the validator node 9's partition;
+    # without it a first-round crash could only be named by node ID.
+    for partitions, who in (({9: 4}, "node 9 (partition 4)"), (None, "node 9")):
+        validator = ReplyValidator(ReplyRules(), partitions=partitions)
+        _filter(validator, 1, [_error_reply(9), _reply(1)])
+        assert [str(d) for d in validator.drops] == [
+            f"round 1 train: dropped reply of {who}: error reply (code 1): ClientAppException: boom"
+        ]
+
+
 def test_superlink_error_reply_for_a_dead_node_names_that_node_not_the_superlink():
     # A node that goes offline is answered for by the SuperLink: the error reply's source is
     # node 1, and only `reply_to_message_id` says which message (and node) it is about.

@@ -55,13 +55,14 @@ def query_partitions(grid: Grid, *, timeout: float = 120.0) -> dict[int, int]:
     if silent:
         log(
             WARNING,
-            "%d of %d nodes reported no partition ID: their place in the client sampling is "
-            "by node ID, which is not reproducible across runs",
+            "%d of %d nodes reported no partition ID: a dropped reply of theirs is named by "
+            "node ID only, and their place in a sampled round is by node ID, which is not "
+            "reproducible across runs",
             silent,
             len(nodes),
         )
     else:
-        log(INFO, "Client sampling: %d nodes ordered by partition ID", len(nodes))
+        log(INFO, "Partitions: all %d nodes ordered by partition ID", len(nodes))
     return out
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from logging import INFO, WARNING
 from pathlib import Path
@@ -58,6 +59,9 @@ def main(grid: Grid, context: Context) -> None:
     state = model.state_dict()
     run = RunStart.open(cfg, strategy, ArrayRecord(state))
     nodes_at_start = len(list(grid.get_node_ids()))
+    # Which partition each node holds: the order of sampled rounds, and the name of a node
+    # whose reply is dropped before it ever said (e.g. one that crashes in round 1).
+    partitions = query_partitions(grid)
     clients = max(int(nodes_at_start * cfg.fraction_train), 1)
     log_privacy(cfg, noised_dims(cfg, model), clients)
     round_log = RoundLog()
@@ -73,8 +77,9 @@ def main(grid: Grid, context: Context) -> None:
         evaluate_every=cfg.evaluate_every,
         offset=run.done,
         round_log=round_log,
+        partitions=partitions,
     ).start(
-        grid=metered_grid(grid, cfg, round_log),
+        grid=metered_grid(grid, cfg, round_log, partitions),
         initial_arrays=run.initial,
         num_rounds=cfg.num_server_rounds - run.done,
         train_config=run.train_config,
@@ -137,12 +142,22 @@ class RunStart:
         )
 
 
-def metered_grid(grid: Grid, cfg: UmedaConfig, round_log: RoundLog) -> Grid:
-    """``grid`` counting bytes into ``round_log``; in partition order when rounds sample."""
+def metered_grid(
+    grid: Grid,
+    cfg: UmedaConfig,
+    round_log: RoundLog,
+    partitions: Mapping[int, int] | None = None,
+) -> Grid:
+    """``grid`` counting bytes into ``round_log``; in partition order when rounds sample.
+
+    ``partitions`` (node ID -> partition ID) is queried from the nodes if not given.
+    """
     metered: Grid = MeteredGrid(grid, round_log)
     if cfg.samples_clients():
         # Sampled rounds train a subset: make which one a function of the seed (sampling.py).
-        metered = PartitionOrderedGrid(metered, query_partitions(grid))
+        if partitions is None:
+            partitions = query_partitions(grid)
+        metered = PartitionOrderedGrid(metered, partitions)
     return metered
 
 

@@ -366,8 +366,8 @@ class MMFiReader:
     def usable_frames(self, seq: SequenceKey, modalities: Sequence[str]) -> np.ndarray:
         """0-based indices of the frames whose files exist and are non-empty in every modality.
 
-        Zero-byte frames are skipped and counted (once per sequence and modality set); a
-        missing folder or file is reported with its path.
+        Zero-byte frames are skipped, counted (once per sequence and modality set) and
+        reported with their path; so is a missing folder or file.
         """
         key = (seq, tuple(modalities))
         if key in self._usable:
@@ -389,6 +389,8 @@ class MMFiReader:
                     ok[i] = False
                 elif size == 0:
                     zero[i] = True
+                    path = seq.frame_path(self.root, m, i)
+                    self.report.problem(f"{path}: zero-byte file, frame skipped")
         skipped = zero & ok
         self.report.skipped_frames += int(skipped.sum())
         usable = np.flatnonzero(ok & ~zero)
