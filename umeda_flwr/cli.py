@@ -3,7 +3,8 @@
 ``umeda privacy plan`` shows the SP-DP noise that a privacy target calls for (paper
 Eq. dp_calib, DESIGN.md 3.7) before a run is started; ``umeda spectrum RUN_DIR`` shows the
 singular-value spectra the SGLT gate sees in a trained model; ``umeda evaluate RUN_DIR``
-scores a trained model per sensor profile on newly generated held-out data.
+scores a trained model per sensor profile on newly generated held-out data; ``umeda analyze
+alignment RUN_DIR`` measures how alike the clients' embeddings are (kernel MMD).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import Annotated
 import click
 import typer
 
+from umeda_flwr.commands.analyze import analyze_app
 from umeda_flwr.commands.bench import bench_app
 from umeda_flwr.commands.data import data_app
 from umeda_flwr.commands.deploy import deploy_app
@@ -39,6 +41,7 @@ app.add_typer(experiment_app, name="experiment")
 app.add_typer(data_app, name="data")
 app.add_typer(deploy_app, name="deploy")
 app.add_typer(bench_app, name="bench")
+app.add_typer(analyze_app, name="analyze")
 app.command("evaluate")(evaluate)
 
 
