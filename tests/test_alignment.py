@@ -8,7 +8,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from tests.test_checkpoint import run_config, run_server
 from tests.test_cli_evaluate import _make_run
+from tests.test_private_sum import task_identity  # noqa: F401 - autouse: a ServerApp process
 from umeda_flwr.alignment import (
     ClientEmbeddings,
     alignment_report,
@@ -17,6 +19,7 @@ from umeda_flwr.alignment import (
     mmd2,
     pca_2d,
 )
+from umeda_flwr.checkpoint import snapshots
 from umeda_flwr.cli import app
 from umeda_flwr.data.federation import load_client
 from umeda_flwr.training import to_tensors
@@ -110,3 +113,37 @@ def test_cli_analyzes_a_run_folders_final_model_and_says_so(tmp_path):
         app, ["analyze", "alignment", str(tmp_path / "nothing")], env={"COLUMNS": "1000"}
     )
     assert missing.exit_code != 0 and "is not a folder" in missing.output
+
+
+def test_a_run_keeps_its_rounds_models_and_the_analysis_follows_them(tmp_path):
+    folder = tmp_path / "kept"
+    config = run_config(
+        **{
+            "num-server-rounds": 2,
+            "output-dir": str(tmp_path),
+            "run-name": "kept",
+            "snapshot-every": 1,
+        }
+    )
+    run_server(config, num_nodes=3)
+    kept = snapshots(folder)
+    assert sorted(kept) == [0, 1, 2]
+    final = torch.load(folder / "model.pt", weights_only=True)
+    last = torch.load(kept[2], weights_only=True)
+    assert all(torch.equal(final[k], last[k]) for k in final)
+    first = torch.load(kept[0], weights_only=True)
+    assert any(not torch.equal(first[k], last[k]) for k in final)  # it trained in between
+
+    result = runner.invoke(
+        app,
+        ["analyze", "alignment", str(folder), str(folder), "--samples", "6"]
+        + ["--figure", str(tmp_path / "both.png")],
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads((folder / "alignment.json").read_text())
+    assert [r["round"] for r in report["rounds"]] == [0, 1, 2]
+    assert report["rounds"][-1]["mean_pairwise"] == report["mean_pairwise"]
+    assert report["rounds"][0]["mean_pairwise"] != report["mean_pairwise"]
+    assert (folder / "alignment-rounds.png").stat().st_size > 0
+    assert (tmp_path / "both.png").stat().st_size > 0
+    assert "round | mean pairwise" in result.output

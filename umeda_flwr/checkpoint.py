@@ -36,6 +36,8 @@ from umeda_flwr.config import CHECKPOINT_FILE, ConfigError, UmedaConfig
 from umeda_flwr.messages import PRIOR_RELEASES
 
 SCHEMA = 1
+# The folder of a run folder that keeps the models of earlier rounds (snapshot-every).
+SNAPSHOT_DIR = "models"
 # Keys a resumed run may change; everything else must match the checkpoint's run config.
 RESUMABLE_CHANGES = ("num-server-rounds", "resume", "run-name", "output-dir")
 
@@ -78,6 +80,33 @@ def save_checkpoint(run_dir: Path, checkpoint: Checkpoint) -> Path:
         os.fsync(f.fileno())
     tmp.replace(path)
     return path
+
+
+def save_snapshot(run_dir: Path, server_round: int, state: Mapping[str, torch.Tensor]) -> Path:
+    """Keep the global model after ``server_round`` as ``run_dir/models/round-RRRR.pt``."""
+    path = snapshot_path(run_dir, server_round)
+    path.parent.mkdir(exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(dict(state), tmp)
+    tmp.replace(path)
+    return path
+
+
+def snapshot_path(run_dir: Path, server_round: int) -> Path:
+    """Where :func:`save_snapshot` keeps round ``server_round``'s model."""
+    return Path(run_dir) / SNAPSHOT_DIR / f"round-{server_round:04d}.pt"
+
+
+def snapshots(run_dir: Path) -> dict[int, Path]:
+    """The kept models of ``run_dir``, by round (empty if it keeps none)."""
+    folder = Path(run_dir) / SNAPSHOT_DIR
+    found = {}
+    for path in sorted(folder.glob("round-*.pt")) if folder.is_dir() else []:
+        try:
+            found[int(path.stem.removeprefix("round-"))] = path
+        except ValueError:
+            continue
+    return found
 
 
 def load_checkpoint(path: Path) -> Checkpoint:
@@ -179,7 +208,9 @@ class Checkpointer:
 
     Flower calls ``evaluate_fn`` after every round's aggregation, so the checkpoint holds
     exactly the arrays the next round starts from. The evaluation of the restored model that
-    ``start()`` runs first is skipped: that round is already in the results.
+    ``start()`` runs first is skipped: that round is already in the results. With
+    ``snapshot_every = k > 0`` the global model of rounds 0, k, 2k, ... is also kept in
+    ``run_dir/models/`` (:func:`save_snapshot`).
     """
 
     def __init__(
@@ -192,8 +223,10 @@ class Checkpointer:
         elapsed: Callable[[], float],
         config: Mapping[str, Any],
         offset: int = 0,
+        snapshot_every: int = 0,
     ) -> None:
         self.evaluate_fn = evaluate_fn
+        self.snapshot_every = snapshot_every
         self.run_dir = Path(run_dir)
         self.strategy = strategy
         self.rounds = rounds
@@ -207,6 +240,8 @@ class Checkpointer:
         if server_round == 0 and self.offset > 0:
             return None
         result = self.evaluate_fn(true_round, arrays)
+        if self.snapshot_every and true_round % self.snapshot_every == 0:
+            save_snapshot(self.run_dir, true_round, arrays.to_torch_state_dict())
         if true_round >= 1:
             checkpoint = Checkpoint(
                 server_round=true_round,

@@ -454,6 +454,7 @@ class UmedaConfig:
     mmfi_root: str = ""
     resume: str = ""
     init_from: str = ""
+    snapshot_every: int = 0
     server_threads: int = 1
     client_threads: int = 0
     data: DataConfig = field(default_factory=DataConfig)
@@ -488,6 +489,11 @@ class UmedaConfig:
         _check(self.weight_decay >= 0.0, "weight-decay", "must be >= 0")
         _check(0.0 <= self.single_view <= 1.0, "single-view", "must be in [0, 1]")
         _check(self.seed >= 0, "seed", "must be >= 0")
+        _check(
+            self.snapshot_every >= 0,
+            "snapshot-every",
+            "must be >= 0 (0 = keep only the final model)",
+        )
         _check(self.server_threads >= 0, "server-threads", "must be >= 0 (0 = torch's default)")
         _check(self.client_threads >= 0, "client-threads", "must be >= 0 (0 = torch's default)")
         _check(bool(self.output_dir.strip()), "output-dir", "must not be empty")

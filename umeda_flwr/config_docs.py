@@ -73,6 +73,10 @@ KEY_HELP: dict[str, str] = {
         "a `model.pt` (or a run folder holding one) the first round starts from instead of a "
         "fresh model, e.g. a public model for private fine-tuning (see [privacy.md](privacy.md))"
     ),
+    "snapshot-every": (
+        "keep the global model of rounds 0, N, 2N, ... in the run folder's `models/` (for "
+        "`umeda analyze alignment` over rounds); 0 = only the final `model.pt`"
+    ),
     "server-threads": (
         "torch threads of the ServerApp process (aggregation, global evaluation); 0 = torch's "
         "default"

@@ -139,6 +139,7 @@ class RunStart:
             elapsed=self.recorder.elapsed,
             config=self.cfg.to_run_config(),
             offset=self.done,
+            snapshot_every=self.cfg.snapshot_every,
         )
 
 
