@@ -22,6 +22,7 @@ from strategies.baselines import (
     ScaffoldStrategy,
 )
 from strategies.private_sum import PrivateSum
+from strategies.robust import Robust, RobustReplies
 from strategies.umeda import UmedaStrategy
 from strategies.upload import CompactUpload
 from umeda_flwr.config import SUM_MECHANISMS, ConfigError, UmedaConfig
@@ -76,6 +77,7 @@ def _umeda(cfg: UmedaConfig) -> Strategy:
         eta_s=cfg.aggregation.eta_s,
         residual=cfg.aggregation.residual,
         aggregator=aggregator,
+        robust=robust_rule(cfg),
         **sampling_kwargs(cfg),
     )
 
@@ -150,6 +152,12 @@ def _umeda_no_spdp(cfg: UmedaConfig) -> Strategy:
     return _umeda(cfg)
 
 
+def robust_rule(cfg: UmedaConfig) -> Robust | None:
+    """The run's robust rule (``aggregation.robust``), or None for the mean."""
+    a = cfg.aggregation
+    return None if a.robust == "none" else Robust(a.robust, hostile=a.hostile, trim=a.trim)
+
+
 def _require(ok: bool, key: str, message: str) -> None:
     # An ablation's name states its setting; a run config that contradicts it is a mistake.
     if not ok:
@@ -186,15 +194,26 @@ MEAN_STRATEGIES = (
 def build_strategy(cfg: UmedaConfig) -> Strategy:
     """The strategy that ``cfg.strategy`` names; ConfigError if it names none.
 
-    When replies hold less than the whole state (``privacy.trainable``, ``privacy.upload``)
-    it comes wrapped in :class:`~strategies.upload.CompactUpload`, and with
+    With ``aggregation.robust`` a stock strategy comes wrapped in
+    :class:`~strategies.robust.RobustReplies` (UMEDA's takes the rule itself). When replies
+    hold less than the whole state (``privacy.trainable``, ``privacy.upload``) it comes
+    wrapped in :class:`~strategies.upload.CompactUpload`, and with
     ``privacy.mechanism`` ``central`` or ``distributed`` in
     :class:`~strategies.private_sum.PrivateSum` around that.
     """
     strategy = _build(cfg)
+    robust = robust_rule(cfg)
+    spec = cfg.strategy.strip()
+    if robust is not None and not isinstance(strategy, UmedaStrategy):
+        _require(
+            spec not in OWN_UPLOAD_STRATEGIES,
+            "aggregation.robust",
+            f"strategy {spec!r} does not average one model; aggregation.robust applies to "
+            "the strategies that do",
+        )
+        strategy = RobustReplies(strategy, robust=robust)
     layout = run_layout(cfg, build_model(cfg.model, num_actions=num_actions(cfg)))
     if layout is not None:
-        spec = cfg.strategy.strip()
         _require(
             spec not in OWN_UPLOAD_STRATEGIES,
             "privacy.trainable" if cfg.privacy.upload == "full" else "privacy.upload",
@@ -207,7 +226,6 @@ def build_strategy(cfg: UmedaConfig) -> Strategy:
     p = cfg.privacy
     if p.mechanism not in SUM_MECHANISMS:
         return strategy
-    spec = cfg.strategy.strip()
     if ":" in spec:
         log(
             WARNING,

@@ -20,9 +20,11 @@ from flwr.serverapp.strategy import FedAvg
 
 from umeda_flwr.aggregation import (
     SPECTRAL_AGGREGATIONS,
+    RobustRule,
     aggregate_kernels,
     array_values,
     modality_aware_average,
+    robust_average,
 )
 from umeda_flwr.config import KERNEL_AGGREGATIONS, RESIDUALS
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
@@ -51,6 +53,10 @@ class UmedaStrategy(FedAvg):
         weighted mean of the out-of-subspace part of the updates.
     aggregator
         The Diff-GNO aggregator (kept across rounds); built with defaults if None.
+    robust
+        A Byzantine-robust rule (``strategies.robust.Robust``) in place of the weighted mean:
+        on every group of keys over the clients that trained them, and on the kernels'
+        spectral states (Diff-GNO then fits only the states the rule keeps).
     **fedavg_kwargs
         Sampling and record-key arguments of :class:`flwr.serverapp.strategy.FedAvg`.
 
@@ -65,6 +71,7 @@ class UmedaStrategy(FedAvg):
         eta_s: float = 1.0,
         residual: str = "drop",
         aggregator: DiffGNOAggregator | None = None,
+        robust: RobustRule | None = None,
         **fedavg_kwargs: Any,
     ) -> None:
         super().__init__(**fedavg_kwargs)
@@ -87,6 +94,7 @@ class UmedaStrategy(FedAvg):
         self.eta_s = eta_s
         self.residual = residual
         self.aggregator = aggregator or DiffGNOAggregator(len(self.kernel_keys) * rank * rank)
+        self.robust = robust
         self._global: dict[str, np.ndarray] | None = None
 
     def state_dict(self) -> dict[str, Any]:
@@ -111,7 +119,10 @@ class UmedaStrategy(FedAvg):
         if self.kernel_aggregation == "diffgno":
             log(INFO, "\t│\t├── Diff-GNO: %r", self.aggregator)
         log(INFO, "\t│\t└── Residual: %s", self.residual)
-        log(INFO, "\t├──> Other keys: modality-aware FedAvg (weighted by examples)")
+        if self.robust is None:
+            log(INFO, "\t├──> Other keys: modality-aware FedAvg (weighted by examples)")
+        else:
+            log(INFO, "\t├──> Other keys, per group of clients that trained them: %r", self.robust)
         super().summary()
 
     def configure_train(
@@ -145,7 +156,10 @@ class UmedaStrategy(FedAvg):
         other = [k for k in self._global if k not in set(self.kernel_keys)]
         spectral = self.kernel_aggregation in SPECTRAL_AGGREGATIONS
         keys = other if spectral else list(self._global)
-        new = modality_aware_average(self._global, states, trained, weights, keys=keys)
+        if self.robust is None:
+            new = modality_aware_average(self._global, states, trained, weights, keys=keys)
+        else:
+            new = robust_average(self._global, states, trained, weights, self.robust, keys=keys)
         if spectral:
             kernels = aggregate_kernels(
                 {k: self._global[k] for k in self.kernel_keys},
@@ -155,8 +169,11 @@ class UmedaStrategy(FedAvg):
                 rank=self.rank,
                 eta_s=self.eta_s,
                 residual=self.residual,
+                robust=self.robust,
             )
             new.update(kernels)
+        if self.robust is not None and hasattr(self.robust, "report"):
+            self.robust.report(server_round)
         arrays = ArrayRecord({k: Array(np.ascontiguousarray(new[k])) for k in self._global})
         metrics = self.train_metrics_aggr_fn(contents, self.weighted_by_key)
         return arrays, metrics

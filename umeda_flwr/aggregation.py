@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -58,6 +58,60 @@ def modality_aware_average(
             np.multiply(client_states[i][key], wi, out=term, dtype=np.float64)
             mean += term
         out[key] = mean.astype(np.asarray(global_state[key]).dtype)
+    return out
+
+
+class RobustRule(Protocol):
+    """A Byzantine-robust aggregation rule over clients' flat vectors (strategies/robust.py)."""
+
+    def __call__(self, stack: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """The aggregate ``(D,)`` of the rows of ``stack`` ``(n, D)`` (float64)."""
+        ...
+
+    def keep(self, stack: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """Indices of the rows the rule trusts (for an aggregator that needs each client)."""
+        ...
+
+
+def robust_average(
+    global_state: Mapping[str, np.ndarray],
+    client_states: Sequence[Mapping[str, np.ndarray]],
+    trained: Sequence[set[str]],
+    weights: Sequence[float],
+    rule: RobustRule,
+    *,
+    keys: Sequence[str] | None = None,
+) -> dict[str, np.ndarray]:
+    """:func:`modality_aware_average` with ``rule`` in place of the weighted mean.
+
+    Keys are grouped by the set of clients that trained them (a Wi-Fi-only client's keys
+    apart from a LiDAR client's), and ``rule`` sees each group's concatenated values over
+    its clients, so a rule that selects clients (Krum) selects them on whole updates of the
+    keys they share. A key nobody trained keeps its global value.
+    """
+    if not len(client_states) == len(trained) == len(weights):
+        raise ValueError("client_states, trained and weights must have one entry per client")
+    groups: dict[tuple[int, ...], list[str]] = {}
+    for key in global_state if keys is None else keys:
+        groups.setdefault(tuple(i for i, t in enumerate(trained) if key in t), []).append(key)
+    w = np.asarray(weights, dtype=np.float64)
+    out: dict[str, np.ndarray] = {}
+    for holders, group in groups.items():
+        if not holders:
+            out.update({k: np.array(global_state[k], copy=True) for k in group})
+            continue
+        stack = np.stack(
+            [
+                np.concatenate([np.asarray(client_states[i][k], np.float64).ravel() for k in group])
+                for i in holders
+            ]
+        )
+        merged = rule(stack, w[list(holders)])
+        start = 0
+        for key in group:
+            ref = np.asarray(global_state[key])
+            out[key] = merged[start : start + ref.size].reshape(ref.shape).astype(ref.dtype)
+            start += ref.size
     return out
 
 
@@ -114,6 +168,7 @@ def aggregate_kernels(
     rank: int,
     eta_s: float = 1.0,
     residual: str = "drop",
+    robust: RobustRule | None = None,
 ) -> dict[str, np.ndarray]:
     """New kernel blocks ``theta_M + eta_s * Delta M*`` from the clients' kernels.
 
@@ -121,7 +176,9 @@ def aggregate_kernels(
     client in ``client_kernels`` has all of them (every client trains the encoder).
     ``aggregator=None`` takes the ``weights``-weighted mean of the states as the consensus
     instead of a Diff-GNO sample; with ``residual="fedavg"`` that is exactly FedAvg on the
-    kernels, with ``"drop"`` it is FedAvg restricted to the top-r subspaces.
+    kernels, with ``"drop"`` it is FedAvg restricted to the top-r subspaces. A ``robust``
+    rule replaces that mean by its robust aggregate of the states, and with an aggregator
+    hands Diff-GNO only the states it keeps (``residual`` must then be ``"drop"``).
     """
     if residual not in RESIDUALS:
         raise ValueError(f"residual must be one of {RESIDUALS}, got {residual!r}")
@@ -140,7 +197,15 @@ def aggregate_kernels(
         deltas[key] = local - theta
     # One state per client: its per-layer coefficients side by side, (n, layers * r^2).
     states = torch.cat([project(deltas[k], *bases[k]) for k in keys], dim=1)
-    if aggregator is None:
+    if robust is not None and residual != "drop":
+        raise ValueError("a robust kernel rule needs residual='drop'")
+    if robust is not None:
+        flat, w64 = states.double().numpy(), np.asarray(weights, dtype=np.float64)
+        if aggregator is None:
+            consensus = torch.from_numpy(robust(flat, w64)).to(torch.float32)
+        else:
+            consensus = aggregator.aggregate(states[torch.as_tensor(robust.keep(flat, w64))])
+    elif aggregator is None:
         consensus = torch.mv(states.T, w)
     else:
         consensus = aggregator.aggregate(states)

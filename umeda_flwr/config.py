@@ -29,6 +29,8 @@ ATTENTION_KINDS: tuple[str, ...] = ("sglt", "lat", "softmax")
 #: How UmedaStrategy updates the kernel blocks, and what it does with the residual.
 KERNEL_AGGREGATIONS = ("diffgno", "top-r-mean", "fedavg")
 RESIDUALS = ("drop", "fedavg")
+#: Byzantine-robust replacements of the mean (strategies/robust.py).
+ROBUST_RULES = ("none", "trimmed-mean", "median", "krum", "multi-krum", "bulyan")
 #: Consensus rules of Diff-GNO (DESIGN 3.9).
 CONSENSUS: tuple[str, ...] = ("sample", "mean-of-samples", "denoise-mean")
 #: The DP mechanism, what it covers, and how its noise is calibrated. ``spdp`` and
@@ -253,6 +255,9 @@ class AggregationConfig:
     kernel: str = "diffgno"
     eta_s: float = 1.0
     residual: str = "drop"
+    robust: str = "none"
+    hostile: int = 1
+    trim: float = 0.2
 
     def __post_init__(self) -> None:
         _check(
@@ -265,6 +270,18 @@ class AggregationConfig:
             self.residual in RESIDUALS,
             "aggregation.residual",
             f"must be one of {RESIDUALS}, got {self.residual!r}",
+        )
+        _check(
+            self.robust in ROBUST_RULES,
+            "aggregation.robust",
+            f"must be one of {ROBUST_RULES}, got {self.robust!r}",
+        )
+        _check(self.hostile >= 0, "aggregation.hostile", f"must be >= 0, got {self.hostile}")
+        _check(0.0 <= self.trim < 0.5, "aggregation.trim", f"must be in [0, 0.5), got {self.trim}")
+        _check(
+            self.robust == "none" or self.kernel == "fedavg" or self.residual == "drop",
+            "aggregation.robust",
+            "a robust rule on the kernels' spectral states needs aggregation.residual='drop'",
         )
 
 
@@ -522,6 +539,12 @@ class UmedaConfig:
             self.privacy.rank <= self.model.d_model,
             "privacy.rank",
             f"{self.privacy.rank} exceeds the kernel size model.d-model={self.model.d_model}",
+        )
+        _check(
+            self.aggregation.robust == "none" or self.privacy.mechanism not in SUM_MECHANISMS,
+            "aggregation.robust",
+            f"{self.aggregation.robust!r} is not a function of the mean update, so it cannot "
+            f"follow noise on the sum (privacy.mechanism={self.privacy.mechanism!r})",
         )
         _check(
             self.privacy.upload != "spectral" or self.aggregation.residual == "drop",

@@ -146,6 +146,17 @@ KEY_HELP: dict[str, str] = {
         "`drop` (paper: only the in-subspace consensus) or `fedavg` (add the mean "
         "out-of-subspace update)"
     ),
+    "aggregation.robust": (
+        "a Byzantine-robust rule in place of the mean: `none`, `trimmed-mean`, `median`, "
+        "`krum`, `multi-krum` or `bulyan` (Flower's math; per group of keys over the clients "
+        "that trained them, and on the kernels' spectral states; see "
+        "[reliability.md](reliability.md))"
+    ),
+    "aggregation.hostile": (
+        "`f`, the hostile clients a round's robust rule tolerates (Krum: `n >= 2f + 3`, "
+        "Bulyan: `n >= 4f + 3`)"
+    ),
+    "aggregation.trim": "share of values `trimmed-mean` drops at each end of every coordinate",
     # diffusion.
     "diffusion.rank": "rank r of the spectral projection (<= `model.d-model`)",
     "diffusion.sigma-min": "VE-SDE schedule: smallest noise scale",
