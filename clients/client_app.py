@@ -37,6 +37,7 @@ from flwr.app import (
 from flwr.clientapp import ClientApp
 from flwr.common import log
 
+from clients.attack import attack_mod, flip_labels
 from clients.spdp_mod import spdp_mod
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.federation import load_client, load_global, num_actions
@@ -85,7 +86,7 @@ LOCAL_MODEL_RECORD = "local-model"
 CONTROL_RECORD = "scaffold-ci"
 
 
-@app.train(mods=[spdp_mod])
+@app.train(mods=[attack_mod, spdp_mod])
 def train(msg: Message, context: Context) -> Message:
     """Train the received global model on the local split for ``local-steps`` steps."""
     return _train_round(msg, context)
@@ -147,6 +148,8 @@ def _train_round(
         return Message(Error(code=DATA_UNUSABLE, reason=str(err)), reply_to=msg)
     config = msg.content["config"]
     server_round = int(config.get(SERVER_ROUND, 0))
+    pid, num_partitions = local.profile.partition_id, _partition(context)[1]
+    train_set = flip_labels(train_set, cfg.attack, pid, num_partitions, num_actions(cfg))
     received = msg.content["arrays"].to_torch_state_dict()
     model = _model(cfg, _own_model(context, keep_local) or received, server_round)
     trainable = set(trainable_keys(model, cfg.privacy.trainable))

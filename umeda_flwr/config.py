@@ -29,6 +29,9 @@ ATTENTION_KINDS: tuple[str, ...] = ("sglt", "lat", "softmax")
 #: How UmedaStrategy updates the kernel blocks, and what it does with the residual.
 KERNEL_AGGREGATIONS = ("diffgno", "top-r-mean", "fedavg")
 RESIDUALS = ("drop", "fedavg")
+#: What hostile clients do (clients/attack.py): flip their update's sign, train on flipped
+#: action labels, send the global model back unchanged, or send the same update in pairs.
+ATTACKS = ("none", "sign-flip", "label-flip", "free-rider", "duplicate")
 #: Byzantine-robust replacements of the mean (strategies/robust.py).
 ROBUST_RULES = ("none", "trimmed-mean", "median", "krum", "multi-krum", "bulyan")
 #: Consensus rules of Diff-GNO (DESIGN 3.9).
@@ -408,6 +411,34 @@ class PrivacyConfig:
 
 
 @dataclass(frozen=True)
+class AttackConfig:
+    """Hostile clients for robustness tests (run-config prefix ``attack.``; clients/attack.py).
+
+    ``kind``: what the hostile clients do (``none``: nobody is hostile); ``clients``: how many
+    are hostile, the partitions with the highest IDs; ``scale``: ``sign-flip`` sends
+    ``-scale`` times the honest update.
+    """
+
+    kind: str = "none"
+    clients: int = 0
+    scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check(self.kind in ATTACKS, "attack.kind", f"must be one of {ATTACKS}, got {self.kind!r}")
+        _check(self.clients >= 0, "attack.clients", f"must be >= 0, got {self.clients}")
+        _check(
+            self.kind != "duplicate" or self.clients != 1,
+            "attack.clients",
+            "'duplicate' needs at least 2 hostile clients (pairs send the same update)",
+        )
+        _check(self.scale > 0.0, "attack.scale", f"must be > 0, got {self.scale}")
+
+    def hostile(self, partition_id: int, num_partitions: int) -> bool:
+        """Whether partition ``partition_id`` of ``num_partitions`` is hostile."""
+        return self.kind != "none" and partition_id >= num_partitions - self.clients
+
+
+@dataclass(frozen=True)
 class ValidationConfig:
     """Which client replies the server aggregates (run-config prefix ``validation.``).
 
@@ -482,6 +513,7 @@ class UmedaConfig:
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     privacy: PrivacyConfig = field(default_factory=PrivacyConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
+    attack: AttackConfig = field(default_factory=AttackConfig)
 
     def __post_init__(self) -> None:
         _check(self.num_server_rounds >= 1, "num-server-rounds", "must be >= 1")
@@ -720,6 +752,7 @@ __all__ = [
     "AggregationConfig",
     "BaselineConfig",
     "MMFiConfig",
+    "AttackConfig",
     "DiffusionConfig",
     "PrivacyConfig",
     "ConfigError",

@@ -213,6 +213,13 @@ KEY_HELP: dict[str, str] = {
         "them (0 = off)"
     ),
     "validation.norm-action": "`drop` an update beyond its bound, or `clip` it onto the bound",
+    # attack.
+    "attack.kind": (
+        "hostile clients for robustness tests (clients/attack.py): `none`, `sign-flip`, "
+        "`label-flip`, `free-rider` or `duplicate` (pairs send the same update)"
+    ),
+    "attack.clients": "how many partitions are hostile: those with the highest IDs",
+    "attack.scale": "`sign-flip` sends `-scale` times the honest update",
 }
 
 # Table sections in page order: (prefix, heading, one-line introduction). The empty prefix
@@ -227,7 +234,11 @@ SECTIONS: tuple[tuple[str, str, str], ...] = (
     ),
     ("baseline.", "`baseline.`", "Settings of the baseline strategies."),
     ("model.", "`model.`", "The SGLT encoder and its heads."),
-    ("aggregation.", "`aggregation.`", "How UmedaStrategy updates the kernel blocks."),
+    (
+        "aggregation.",
+        "`aggregation.`",
+        "How UmedaStrategy updates the kernel blocks, and the robust rules.",
+    ),
     ("diffusion.", "`diffusion.`", "Diff-GNO's spectral projection and score model."),
     (
         "privacy.",
@@ -238,6 +249,12 @@ SECTIONS: tuple[tuple[str, str, str], ...] = (
         "validation.",
         "`validation.`",
         "Which client replies the server aggregates ([reliability.md](reliability.md)).",
+    ),
+    (
+        "attack.",
+        "`attack.`",
+        "Hostile clients, for robustness tests of `aggregation.robust` "
+        "([reliability.md](reliability.md)).",
     ),
 )
 
