@@ -2,7 +2,10 @@
 
 import csv
 import json
+import sys
 
+import numpy as np
+import pytest
 import tomllib
 import torch
 
@@ -108,3 +111,17 @@ def test_curves_draw_every_profile_and_both_references(tmp_path, monkeypatch):
     b_line = mpjpe.get_lines()[3]
     assert list(b_line.get_ydata()) == [200.0, 201.0, 202.0]
     assert loss.get_legend() is None
+
+
+def test_round_records_carry_the_servers_memory_and_the_run_folders_size(tmp_path):
+    from umeda_flwr.metering import folder_mb, process_rss_mb
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "x.bin").write_bytes(b"\0" * 1_500_000)
+    (tmp_path / "y.bin").write_bytes(b"\0" * 500_000)
+    assert folder_mb(tmp_path) == pytest.approx(2.0)
+    assert folder_mb(tmp_path / "missing") == 0.0
+    before = process_rss_mb()
+    block = np.ones(50_000_000 // 8)  # 50 MB, touched
+    assert process_rss_mb() > before + 40 or sys.platform != "linux"
+    del block

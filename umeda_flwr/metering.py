@@ -8,14 +8,38 @@ changes what the strategy does, so a user's own strategy is measured exactly lik
 
 from __future__ import annotations
 
+import os
+import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from flwr.app import Message, MetricRecord, RecordDict
 from flwr.serverapp import Grid
 
 from umeda_flwr.grid import GridProxy
+
+
+def process_rss_mb() -> float:
+    """Resident memory of the calling process in MB (Linux: now; elsewhere: its peak)."""
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except (OSError, ValueError, IndexError):
+        import resource
+
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KB on Linux, B on macOS
+        return peak / (1e6 if sys.platform == "darwin" else 1e3)
+
+
+def folder_mb(folder: Path) -> float:
+    """Bytes of every file under ``folder``, in MB (0 if it does not exist)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0.0
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) / 1e6
 
 
 def content_bytes(content: RecordDict) -> int:

@@ -32,7 +32,7 @@ from umeda_flwr.config import SUM_MECHANISMS, ConfigError, UmedaConfig
 from umeda_flwr.data.federation import load_global, num_actions, training_labels
 from umeda_flwr.evaluation import Estimates, HeldOut, Report, reference_scores, score
 from umeda_flwr.evaluation import merge as merge_reports
-from umeda_flwr.metering import MeteredGrid, RoundLog
+from umeda_flwr.metering import MeteredGrid, RoundLog, folder_mb, process_rss_mb
 from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys, trainable_keys
 from umeda_flwr.privacy.accounting import exact_epsilon, run_calibration
 from umeda_flwr.privacy.spdp import mean_noise_ratio, scope_warning
@@ -333,6 +333,9 @@ class GlobalEvaluator:
             **self.round_log.flush(),
         }
         entry["elapsed_s"] = self.recorder.elapsed()
+        # What a long run must keep bounded: the server's memory and its run folder.
+        entry["server_rss_mb"] = process_rss_mb()
+        entry["run_dir_mb"] = folder_mb(self.recorder.run_dir)
         self.recorder.add_round(entry)
         log(INFO, "%s", format_round(entry, self.cfg.num_server_rounds))
         if entry["profiles"]:
