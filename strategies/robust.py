@@ -68,6 +68,10 @@ class Robust:
         if not 0.0 <= self.trim < 0.5:
             raise ValueError(f"trim must be in [0, 0.5), got {self.trim}")
 
+    def __str__(self) -> str:
+        extra = f", trim {self.trim:g}" if self.rule == "trimmed-mean" else ""
+        return f"{self.rule} (hostile clients tolerated: {self.hostile}{extra})"
+
     def needs(self) -> int:
         """The fewest clients the rule works with."""
         f = self.hostile
@@ -145,7 +149,7 @@ class RobustReplies(StrategyWrapper):
 
     def summary(self) -> None:
         """Log the rule, then the inner strategy's summary."""
-        log(INFO, "\t├──> Robust aggregation: %s", _describe(self.robust))
+        log(INFO, "\t├──> Robust aggregation: %s", self.robust)
         self.strategy.summary()
 
     def aggregate_train(
@@ -173,11 +177,6 @@ class RobustReplies(StrategyWrapper):
         return self.strategy.aggregate_train(
             server_round, [Message(metadata=replies[0].metadata, content=content)]
         )
-
-
-def _describe(robust: Robust) -> str:
-    extra = f", trim {robust.trim:g}" if robust.rule == "trimmed-mean" else ""
-    return f"{robust.rule} (hostile clients tolerated: {robust.hostile}{extra})"
 
 
 def _trained(reply: Message, state: dict[str, np.ndarray]) -> set[str]:

@@ -122,7 +122,7 @@ class UmedaStrategy(FedAvg):
         if self.robust is None:
             log(INFO, "\t├──> Other keys: modality-aware FedAvg (weighted by examples)")
         else:
-            log(INFO, "\t├──> Other keys, per group of clients that trained them: %r", self.robust)
+            log(INFO, "\t├──> Other keys, per group of clients that trained them: %s", self.robust)
         super().summary()
 
     def configure_train(
