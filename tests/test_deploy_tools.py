@@ -1,5 +1,6 @@
 """Certificates, node keys, the Flower config and pid bookkeeping of umeda_flwr.deploy (fast)."""
 
+import dataclasses
 import ipaddress
 import sys
 import time
@@ -15,7 +16,7 @@ from typer.testing import CliRunner
 from umeda_flwr.cli import app
 from umeda_flwr.deploy import flower_config
 from umeda_flwr.deploy.certs import make_certificates, make_node_keys
-from umeda_flwr.deploy.local import Deployment, start_local
+from umeda_flwr.deploy.local import Deployment, DeploymentError, restart_superlink, start_local
 from umeda_flwr.deploy.processes import ProcessRecord, descendants, start, stop
 
 
@@ -125,27 +126,56 @@ def test_a_reused_pid_is_never_signalled(tmp_path):
         proc.wait()
 
 
-def test_deployment_record_round_trips(tmp_path):
+def _stopped_deployment(tmp_path, name: str = "sleeper", **fields) -> Deployment:
+    """A saved deployment record whose one process (called ``name``) has exited."""
     record, proc = _sleeper(tmp_path)
     proc.kill()
     proc.wait()
+    fields = {"tls": False, "auth": False, **fields}
     dep = Deployment(
         workdir=tmp_path,
         connection="c",
         address="127.0.0.1:1",
-        tls=True,
-        auth=False,
         flwr_home=tmp_path / "home",
         cwd=tmp_path,
         num_supernodes=1,
-        root_certificates=str(tmp_path / "ca.crt"),
-        processes=[record],
-        node_ids={"supernode-0": 7},
+        processes=[dataclasses.replace(record, name=name)],
+        **fields,
     )
     dep.save()
+    return dep
+
+
+def test_deployment_record_round_trips(tmp_path):
+    dep = _stopped_deployment(
+        tmp_path,
+        tls=True,
+        root_certificates=str(tmp_path / "ca.crt"),
+        database=str(tmp_path / "state.db"),
+        node_ids={"supernode-0": 7},
+    )
     again = Deployment.load(tmp_path)
-    assert again == dep and again.process("sleeper") == record
+    assert again == dep and again.process("sleeper") == dep.processes[0]
     assert again.running() == []
+
+
+def test_restart_refuses_a_superlink_without_database_or_still_running(tmp_path):
+    dep = _stopped_deployment(tmp_path, name="superlink")
+    with pytest.raises(DeploymentError, match="in memory.*--database"):
+        restart_superlink(dep, timeout=1)
+    result = CliRunner().invoke(app, ["deploy", "restart", "--workdir", str(tmp_path)])
+    assert result.exit_code == 1 and "--database FILE" in result.output
+    record, proc = _sleeper(tmp_path)
+    try:
+        dep.processes = [dataclasses.replace(record, name="superlink")]
+        dep.database = str(tmp_path / "state.db")
+        with pytest.raises(DeploymentError, match="still running"):
+            restart_superlink(dep, timeout=1)
+    finally:
+        proc.kill()
+        proc.wait()
+    # Nothing was started or forgotten: the record still names the same process.
+    assert Deployment.load(tmp_path).processes[0].name == "superlink"
 
 
 def test_bad_arguments_are_refused_before_anything_starts(tmp_path):

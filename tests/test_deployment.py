@@ -1,12 +1,13 @@
 """Flower's deployment runtime on loopback: real SuperLink and SuperNode processes (marked).
 
-One TLS SuperLink with SuperNode authentication and three registered SuperNodes serve
-the whole module, started by ``umeda_flwr.deploy.local`` exactly as ``umeda deploy local
---tls --auth`` does, with a private FLWR_HOME and free ports. Every process is stopped by
-its recorded pid at the end, also when a test fails; a sweep for anything that still
-mentions the module's folder follows.
+One TLS SuperLink with SuperNode authentication, its state in a database file, and three
+registered SuperNodes serve the whole module, started by ``umeda_flwr.deploy.local``
+exactly as ``umeda deploy local --tls --auth --database FILE`` does, with a private
+FLWR_HOME and free ports. Every process is stopped by its recorded pid at the end, also
+when a test fails; a sweep for anything that still mentions the module's folder follows.
 
-The tests run in file order: the last one kills a SuperNode.
+The tests run in file order: one crashes and restarts the SuperLink, the last one kills a
+SuperNode.
 """
 
 import json
@@ -19,9 +20,10 @@ import tomli_w
 from flwr.common.config import parse_config_args
 
 from tests.support import FLWR, ROOT, SMALL_RUN, stop_processes_mentioning
+from umeda_flwr.config import CHECKPOINT_FILE
 from umeda_flwr.deploy import flower_config
 from umeda_flwr.deploy.certs import make_node_keys
-from umeda_flwr.deploy.local import Deployment, start_local, stop_local
+from umeda_flwr.deploy.local import Deployment, restart_superlink, start_local, stop_local
 from umeda_flwr.deploy.processes import kill_tree, stop
 
 pytestmark = pytest.mark.deployment
@@ -42,11 +44,28 @@ def deployment(tmp_path_factory):
             connection=CONNECTION,
             flwr_home=root / "flwr-home",
             cwd=root,
+            database=root / "state" / "superlink.db",
         )
     finally:
         if (workdir / "deployment.json").exists():
             stop_local(workdir)
         stop_processes_mentioning(str(root))
+
+
+@pytest.fixture(scope="module")
+def two_rounds(deployment, tmp_path_factory):
+    """The module's uninterrupted run: SMALL_RUN's 2 rounds on the 3 SuperNodes."""
+    out = tmp_path_factory.mktemp("two-rounds")
+    proc = subprocess.run(
+        _run_command(out, "tls-auth"),
+        env=deployment.client_env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, log
+    return out / "tls-auth", _results(out, "tls-auth", log), log
 
 
 def _run_command(out: Path, run_name: str, extra: str = "") -> list[str]:
@@ -76,6 +95,7 @@ def test_connection_is_written_with_the_ca(deployment):
     # The SuperLink serves HTTPS only and was told to refuse unknown SuperNodes.
     superlink = deployment.process("superlink")
     assert "--enable-supernode-auth" in superlink.cmdline
+    assert superlink.cmdline[superlink.cmdline.index("--database") + 1] == deployment.database
     assert "Uvicorn running on https://" in _log(superlink)
     assert len(deployment.node_ids) == 3
 
@@ -105,6 +125,27 @@ def test_unregistered_supernode_is_refused(deployment, tmp_path):
     superlink_log = _log(deployment.process("superlink"))
     assert "No SuperNode found with the given public key" in superlink_log
     # The registered three are all still online, and nobody else is.
+    assert _online(deployment) == set(deployment.node_ids.values())
+
+
+def test_flwr_run_of_two_rounds_on_tls_and_authenticated_supernodes(deployment, two_rounds):
+    run_dir, results, log = two_rounds
+    assert [r["round"] for r in results["rounds"]] == [0, 1, 2]
+    for entry in results["rounds"][1:]:
+        trained = {c["partition-id"] for c in entry["clients"] if c["phase"] == "train"}
+        assert trained == {0, 1, 2}
+        assert entry["bytes_up"] > 0 and not entry["failures"]
+    for name in ("config.toml", "metrics.csv", "model.pt"):
+        assert (run_dir / name).is_file(), name
+    assert log.count("aggregate_train: Received 3 results and 0 failures") == 2
+    for i in range(3):
+        assert _log(deployment.process(f"supernode-{i}")).count("Receiving: train message") >= 2
+    # The refused SuperNodes of the previous test never got anything.
+    for name in ("stray-key", "stray-nokey"):
+        assert "Receiving:" not in _log(deployment.process(name))
+
+
+def _online(deployment: Deployment) -> set[int]:
     listing = subprocess.run(
         [str(FLWR), "supernode", "list", CONNECTION, "--format", "json"],
         env=deployment.client_env(),
@@ -112,36 +153,69 @@ def test_unregistered_supernode_is_refused(deployment, tmp_path):
         text=True,
         timeout=120,
     )
-    online = {
-        int(n["node-id"]) for n in json.loads(listing.stdout)["nodes"] if n["status"] == "online"
-    }
-    assert online == set(deployment.node_ids.values())
+    nodes = json.loads(listing.stdout)["nodes"]
+    return {int(n["node-id"]) for n in nodes if n["status"] == "online"}
 
 
-def test_flwr_run_of_two_rounds_on_tls_and_authenticated_supernodes(deployment, tmp_path):
+def test_a_crashed_superlink_restarts_and_the_run_resumes_to_the_same_result(
+    deployment: Deployment, two_rounds, tmp_path
+):
+    # Prepare: the uninterrupted run's run config, stopped by a SuperLink crash in round 2.
+    _, whole, _ = two_rounds
+    registered = dict(deployment.node_ids)  # the 3 SuperNodes' IDs from their keys
+    output = tmp_path / "flwr-run.log"
+    with output.open("w") as out:
+        run = subprocess.Popen(
+            _run_command(tmp_path, "tls-auth"), env=deployment.client_env(), stdout=out, stderr=out
+        )
+    run_dir = tmp_path / "tls-auth"
+    try:
+        deadline = time.monotonic() + 300
+        while not (run_dir / CHECKPOINT_FILE).exists():  # written after round 1
+            assert run.poll() is None, output.read_text()
+            assert time.monotonic() < deadline, "no checkpoint after round 1"
+            time.sleep(0.2)
+        # The server box dies: the SuperLink with its SuperExec and ServerApp, at once.
+        kill_tree(deployment.process("superlink"))
+        run.wait(timeout=120)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    assert run.returncode != 0, output.read_text()
+    assert "Connection to the SuperLink is unavailable" in output.read_text()
+    cut = json.loads((run_dir / "results.json").read_text())
+    assert [r["round"] for r in cut["rounds"]] == [0, 1]
+
+    # Execute: restart it from its database, then submit the run again with resume=.
+    restart_superlink(deployment, timeout=180)
     proc = subprocess.run(
-        _run_command(tmp_path, "tls-auth"),
+        _run_command(tmp_path, "resumed", f"resume='{run_dir}'"),
         env=deployment.client_env(),
         capture_output=True,
         text=True,
         timeout=600,
     )
     log = proc.stdout + proc.stderr
+
+    # Assert: the registered keys survived (same node IDs, all online, nobody refused) ...
+    assert deployment.node_ids == registered
+    assert _online(deployment) == set(registered.values())
+    assert "No SuperNode found with the given public key" not in _tail_since_restart(deployment)
+    # ... and the resumed run ran round 2 only and ends exactly like the uninterrupted one.
     assert proc.returncode == 0, log
-    results = _results(tmp_path, "tls-auth", log)
-    assert [r["round"] for r in results["rounds"]] == [0, 1, 2]
-    for entry in results["rounds"][1:]:
-        trained = {c["partition-id"] for c in entry["clients"] if c["phase"] == "train"}
-        assert trained == {0, 1, 2}
-        assert entry["bytes_up"] > 0 and not entry["failures"]
-    for name in ("config.toml", "metrics.csv", "model.pt"):
-        assert (tmp_path / "tls-auth" / name).is_file(), name
-    assert log.count("aggregate_train: Received 3 results and 0 failures") == 2
-    for i in range(3):
-        assert _log(deployment.process(f"supernode-{i}")).count("Receiving: train message") >= 2
-    # The refused SuperNodes of the previous test never got anything.
-    for name in ("stray-key", "stray-nokey"):
-        assert "Receiving:" not in _log(deployment.process(name))
+    assert "Resuming" in log and log.count("aggregate_train: Received 3 results") == 1, log
+    resumed = json.loads((run_dir / "results.json").read_text())
+    keys = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm", "train_loss")
+    assert [[r["round"], *(r.get(k) for k in keys)] for r in resumed["rounds"]] == [
+        [r["round"], *(r.get(k) for k in keys)] for r in whole["rounds"]
+    ]
+    assert resumed["final"]["mpjpe_mm"] == whole["final"]["mpjpe_mm"]
+
+
+def _tail_since_restart(deployment: Deployment) -> str:
+    text = _log(deployment.process("superlink"))
+    return text[text.rfind("Uvicorn running on") :]
 
 
 def test_a_supernode_killed_mid_round_does_not_stop_the_run(deployment: Deployment, tmp_path):

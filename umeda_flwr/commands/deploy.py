@@ -16,7 +16,9 @@ import typer
 from umeda_flwr.deploy import certs
 from umeda_flwr.deploy.local import (
     DEFAULT_CONNECTION,
+    Deployment,
     DeploymentError,
+    restart_superlink,
     start_local,
     stop_local,
 )
@@ -39,6 +41,13 @@ def deploy_local(
     connection: Annotated[
         str, typer.Option(help="Name of the SuperLink connection written to config.toml.")
     ] = DEFAULT_CONNECTION,
+    database: Annotated[
+        Path | None,
+        typer.Option(
+            help="SQLite file for the SuperLink's state (runs, node IDs, registered keys), "
+            "so that `umeda deploy restart` can bring it back; default: in memory."
+        ),
+    ] = None,
     timeout: Annotated[
         float, typer.Option(help="Seconds to wait until every SuperNode is online.")
     ] = 120.0,
@@ -57,12 +66,15 @@ def deploy_local(
             tls=tls,
             auth=auth,
             connection=connection,
+            database=database,
             timeout=timeout,
         )
     except (DeploymentError, ValueError) as err:
         typer.echo(f"Error: {err}", err=True)
         raise typer.Exit(code=1) from err
     mode = ("TLS" if tls else "insecure") + (", SuperNode authentication" if auth else "")
+    state = f"state in {deployment.database}" if deployment.database else "state in memory"
+    mode += f", {state}"
     lines = [
         f"SuperLink on {deployment.address} ({mode}), "
         f"{supernodes} SuperNodes online; records and logs in {deployment.workdir}",
@@ -93,6 +105,28 @@ def deploy_stop(
     typer.echo("\n".join(report))
     if any("still running" in line for line in report):
         raise typer.Exit(code=1)
+
+
+@deploy_app.command("restart")
+def deploy_restart(
+    workdir: Annotated[Path, typer.Option(help="The folder given to `umeda deploy local`.")],
+    timeout: Annotated[
+        float, typer.Option(help="Seconds to wait until the SuperNodes are online again.")
+    ] = 120.0,
+) -> None:
+    """Start a stopped or crashed SuperLink again from its database; SuperNodes reconnect."""
+    try:
+        deployment = Deployment.load(workdir)
+        record = restart_superlink(deployment, timeout=timeout)
+    except DeploymentError as err:
+        typer.echo(f"Error: {err}", err=True)
+        raise typer.Exit(code=1) from err
+    typer.echo(
+        f"SuperLink on {deployment.address} again (pid {record.pid}, state in "
+        f"{deployment.database}); its SuperNodes are online under their old IDs.\n"
+        "A run it was serving does not go on by itself: submit it again with "
+        "--run-config \"resume='<its run folder>'\" (see docs/deployment.md)."
+    )
 
 
 @deploy_app.command("certs")

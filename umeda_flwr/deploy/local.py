@@ -52,6 +52,7 @@ class Deployment:
     cwd: Path
     num_supernodes: int
     root_certificates: str | None = None
+    database: str | None = None
     processes: list[ProcessRecord] = field(default_factory=list)
     node_ids: dict[str, int] = field(default_factory=dict)
 
@@ -72,6 +73,7 @@ class Deployment:
             "cwd": str(self.cwd),
             "num_supernodes": self.num_supernodes,
             "root_certificates": self.root_certificates,
+            "database": self.database,
             "processes": [p.to_json() for p in self.processes],
             "node_ids": self.node_ids,
         }
@@ -96,6 +98,7 @@ class Deployment:
             cwd=Path(data["cwd"]),
             num_supernodes=int(data["num_supernodes"]),
             root_certificates=data.get("root_certificates"),
+            database=data.get("database"),
             processes=[ProcessRecord.from_json(p) for p in data["processes"]],
             node_ids={k: int(v) for k, v in data.get("node_ids", {}).items()},
         )
@@ -154,6 +157,7 @@ def start_local(
     connection: str = DEFAULT_CONNECTION,
     flwr_home: Path | None = None,
     cwd: Path | None = None,
+    database: Path | None = None,
     timeout: float = 120.0,
 ) -> Deployment:
     """Start a SuperLink and ``supernodes`` SuperNodes on loopback; return when all are online.
@@ -176,6 +180,10 @@ def start_local(
     cwd : Path | None
         Working directory of the SuperLink, so of the ServerApp: relative ``output-dir``
         paths are resolved there (default: the current directory).
+    database : Path | None
+        SQLite file of the SuperLink's state (runs, registered SuperNode keys, node IDs),
+        so that a restarted SuperLink (:func:`restart_superlink`) still knows them. None:
+        Flower's in-memory state, lost when the SuperLink stops.
     timeout : float
         Seconds to wait for the SuperLink and for every SuperNode to be online.
 
@@ -210,7 +218,10 @@ def start_local(
         flwr_home=Path(flwr_home or flower_config.flwr_home()).resolve(),
         cwd=Path(cwd or Path.cwd()).resolve(),
         num_supernodes=supernodes,
+        database=str(Path(database).resolve()) if database is not None else None,
     )
+    if deployment.database is not None:
+        Path(deployment.database).parent.mkdir(parents=True, exist_ok=True)
     deployment.save()
     try:
         _start_all(deployment, port, timeout)
@@ -265,6 +276,8 @@ def _start_all(deployment: Deployment, port: int, timeout: float) -> None:
     if deployment.auth:
         keys = certs.make_node_keys(workdir / "keys", deployment.num_supernodes)
         cmd += ["--enable-supernode-auth"]
+    if deployment.database is not None:
+        cmd += ["--database", deployment.database]
     cmd += [
         "--isolation",
         "subprocess",
@@ -274,14 +287,7 @@ def _start_all(deployment: Deployment, port: int, timeout: float) -> None:
         "--port",
         str(port),
     ]
-    home = workdir / "superlink"
-    home.mkdir(parents=True, exist_ok=True)
-    record, proc = start(
-        "superlink", cmd, log=workdir / "logs" / "superlink.log", env=_env(home), cwd=deployment.cwd
-    )
-    deployment.processes.append(record)
-    deployment.save()
-    _wait_for_superlink(record, proc, port, timeout)
+    _start_superlink(deployment, cmd, port, timeout)
 
     flower_config.write_connection(
         deployment.flwr_home,
@@ -314,6 +320,71 @@ def _start_all(deployment: Deployment, port: int, timeout: float) -> None:
     _confirm_online(deployment, timeout)
 
 
+def restart_superlink(deployment: Deployment, *, timeout: float = 120.0) -> ProcessRecord:
+    """Start the deployment's SuperLink again, as recorded, after it stopped or crashed.
+
+    The same command line, so the same address, certificates and ``--database``: with a
+    database the restarted SuperLink still holds the registered SuperNode keys, their node
+    IDs and the earlier runs, and the SuperNodes (which retry their connection forever)
+    come back under their old IDs. Returns when every recorded SuperNode that still runs
+    is online again. An unfinished run does not go on by itself: submit it again with
+    ``resume=<its run folder>`` (see docs/deployment.md).
+
+    Raises
+    ------
+    DeploymentError
+        If the SuperLink still runs, was started without a database (a restart would
+        forget every registered key and the SuperNodes would be refused), or does not
+        come back in time.
+
+    """
+    old = deployment.process("superlink")
+    if old.is_running():
+        raise DeploymentError(
+            f"the SuperLink (pid {old.pid}) is still running; stop it before restarting it"
+        )
+    if deployment.database is None:
+        raise DeploymentError(
+            "this deployment's SuperLink keeps its state in memory, so a restart would "
+            "forget its runs, node IDs and registered SuperNode keys; start the deployment "
+            "with a database (`umeda deploy local --database FILE`) to restart it"
+        )
+    port = int(deployment.address.rsplit(":", 1)[1])
+    if _port_open(port):
+        raise DeploymentError(f"port {port} of the SuperLink is taken by another process")
+    deployment.processes.remove(old)
+    record = _start_superlink(deployment, list(old.cmdline), port, timeout)
+    # The SuperNodes reconnect on their own; wait for those still alive, by their old IDs.
+    alive = [
+        name
+        for name in deployment.node_ids
+        if any(p.name == name and p.is_running() for p in deployment.processes)
+    ]
+    _confirm_online(deployment, timeout, names=alive)
+    return record
+
+
+def _start_superlink(
+    deployment: Deployment, cmd: list[str], port: int, timeout: float
+) -> ProcessRecord:
+    home = deployment.workdir / "superlink"
+    home.mkdir(parents=True, exist_ok=True)
+    log = deployment.workdir / "logs" / "superlink.log"
+    # A restart appends to the same log: only what this process writes says it is ready.
+    offset = log.stat().st_size if log.exists() else 0
+    record, proc = start(
+        "superlink",
+        cmd,
+        log=log,
+        env=_env(home),
+        cwd=deployment.cwd,
+    )
+    deployment.processes.insert(0, record)
+    deployment.save()
+    _wait_for_superlink(record, proc, port, timeout, offset)
+    return record
+
+
 def wait_for_supernode(record: ProcessRecord, proc: subprocess.Popen, timeout: float) -> int:
     """Wait until a SuperNode is connected (its log names its node id); return the id."""
     deadline = time.monotonic() + timeout
@@ -336,12 +407,12 @@ def wait_for_supernode(record: ProcessRecord, proc: subprocess.Popen, timeout: f
 
 
 def _wait_for_superlink(
-    record: ProcessRecord, proc: subprocess.Popen, port: int, timeout: float
+    record: ProcessRecord, proc: subprocess.Popen, port: int, timeout: float, offset: int = 0
 ) -> None:
     deadline = time.monotonic() + timeout
     log = Path(record.log)
     while True:
-        text = log.read_text(errors="replace") if log.exists() else ""
+        text = log.read_bytes()[offset:].decode(errors="replace") if log.exists() else ""
         if "Uvicorn running on" in text and _port_open(port):
             return
         if proc.poll() is not None:
@@ -355,9 +426,14 @@ def _wait_for_superlink(
         time.sleep(0.2)
 
 
-def _confirm_online(deployment: Deployment, timeout: float) -> None:
-    """Ask the SuperLink itself (``flwr supernode list``) that every node is online."""
-    wanted = set(deployment.node_ids[f"supernode-{i}"] for i in range(deployment.num_supernodes))
+def _confirm_online(deployment: Deployment, timeout: float, names: list[str] | None = None) -> None:
+    """Ask the SuperLink itself (``flwr supernode list``) that the nodes are online.
+
+    ``names``: the recorded SuperNodes to wait for (default: all ``num_supernodes``).
+    """
+    if names is None:
+        names = [f"supernode-{i}" for i in range(deployment.num_supernodes)]
+    wanted = {deployment.node_ids[name] for name in names}
     deadline = time.monotonic() + timeout
     online: set[int] = set()
     while True:
