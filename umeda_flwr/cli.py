@@ -4,7 +4,8 @@
 Eq. dp_calib, DESIGN.md 3.7) before a run is started; ``umeda spectrum RUN_DIR`` shows the
 singular-value spectra the SGLT gate sees in a trained model; ``umeda evaluate RUN_DIR``
 scores a trained model per sensor profile on newly generated held-out data; ``umeda analyze
-alignment RUN_DIR`` measures how alike the clients' embeddings are (kernel MMD).
+alignment RUN_DIR`` measures how alike the clients' embeddings are (kernel MMD); ``umeda
+attack membership RUN_DIR`` measures what the final model gives away about its training frames.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import click
 import typer
 
 from umeda_flwr.commands.analyze import analyze_app
+from umeda_flwr.commands.attack import attack_app
 from umeda_flwr.commands.bench import bench_app
 from umeda_flwr.commands.data import data_app
 from umeda_flwr.commands.deploy import deploy_app
@@ -42,6 +44,7 @@ app.add_typer(data_app, name="data")
 app.add_typer(deploy_app, name="deploy")
 app.add_typer(bench_app, name="bench")
 app.add_typer(analyze_app, name="analyze")
+app.add_typer(attack_app, name="attack")
 app.command("evaluate")(evaluate)
 
 

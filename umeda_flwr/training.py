@@ -93,6 +93,27 @@ def task_loss(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) 
     )
 
 
+def sample_losses(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) -> Tensor:
+    """:func:`task_loss` of each row on its own, ``(B,)``; their mean is ``task_loss``.
+
+    What a loss-threshold membership attack reads (``umeda_flwr.membership``).
+    """
+    location_loss = ((out.location - location) ** 2).sum(-1)
+    if out.wifi_rows is not None and out.wifi_location is not None:
+        location_loss = location_loss + ((out.wifi_location - location) ** 2).sum(-1) * (
+            out.wifi_rows
+        )
+    relative = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
+    action_loss = F.cross_entropy(
+        out.action_logits, action, label_smoothing=ACTION_LABEL_SMOOTHING, reduction="none"
+    )
+    return (
+        location_loss
+        + RELATIVE_POSE_WEIGHT * relative.sum(-1).mean(-1)
+        + ACTION_LOSS_WEIGHT * action_loss
+    )
+
+
 def _root_relative(pose: Tensor, location: Tensor) -> Tensor:
     offset = torch.cat([location, torch.zeros_like(location[:, :1])], dim=-1)
     return pose - offset.unsqueeze(1)
