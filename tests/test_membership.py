@@ -126,6 +126,13 @@ def test_cli_attacks_a_run_folder_and_writes_its_report(tmp_path):
     assert (folder / "membership.png").stat().st_size > 0
     again = runner.invoke(app, ["attack", "membership", str(folder), "--samples", "4", "--json"])
     assert json.loads(again.stdout.splitlines()[-1])["pooled"] == report["pooled"]
+    two = runner.invoke(
+        app, ["attack", "membership", str(folder), "--samples", "4", "--clients", "2"]
+    )
+    assert [
+        c["partition-id"] for c in json.loads((folder / "membership.json").read_text())["clients"]
+    ] == [0, 1]
+    assert two.exit_code == 0
     missing = runner.invoke(
         app, ["attack", "membership", str(tmp_path / "nothing")], env={"COLUMNS": "1000"}
     )

@@ -30,12 +30,17 @@ MEMBERSHIP_FIGURE = "membership.png"
 
 
 def membership_of_run(
-    folder: Path, *, samples: int = 256, echo: Callable[[str], None] = lambda _: None
+    folder: Path,
+    *,
+    samples: int = 256,
+    clients: int | None = None,
+    echo: Callable[[str], None] = lambda _: None,
 ) -> dict[str, Any]:
     """The membership report of ``folder``'s final model; writes its JSON and figure there.
 
     At most ``samples`` training and ``samples`` held-out frames per client, drawn with the
-    run's seed, so two calls on one folder give one report.
+    run's seed, so two calls on one folder give one report; ``clients``: only the first
+    that many partitions (None: all; the sensor profiles cycle over partition IDs).
     """
     import torch
 
@@ -45,8 +50,8 @@ def membership_of_run(
 
     run = load_run(folder)
     generator = torch.Generator().manual_seed(run.cfg.seed)
-    clients = []
-    for pid in range(run.num_partitions):
+    attacked = []
+    for pid in range(min(run.num_partitions, clients or run.num_partitions)):
         local = load_client(run.cfg, pid, run.num_partitions)
         if len(local.train) == 0 or len(local.test) == 0:
             echo(f"  partition {pid}: no training or no held-out frames, left out")
@@ -56,9 +61,9 @@ def membership_of_run(
             take = torch.randperm(len(split), generator=generator)[:samples]
             frames = to_tensors(split.subset(take.sort().values.numpy()))
             splits.append(frame_losses(run.model, frames))
-        clients.append(ClientFrames(pid, local.profile.profile, *splits))
+        attacked.append(ClientFrames(pid, local.profile.profile, *splits))
         echo(f"  partition {pid} ({local.profile.profile}): {len(splits[0])} + {len(splits[1])}")
-    if not clients:
+    if not attacked:
         raise ValueError("no client of the run has both training and held-out frames")
     report = {
         "run": str(run.folder),
@@ -69,11 +74,11 @@ def membership_of_run(
         },
         "attack": "loss threshold (lower loss = member); members: a client's training "
         "frames, non-members: its held-out frames",
-        **membership_report(clients),
+        **membership_report(attacked),
     }
     files = [run.folder / MEMBERSHIP_FILE, run.folder / MEMBERSHIP_FIGURE]
     files[0].write_text(json.dumps(report, indent=2))
-    _roc_figure(files[1], clients, report)
+    _roc_figure(files[1], attacked, report)
     report["files"] = [str(f) for f in files]
     return report
 
@@ -146,6 +151,10 @@ def membership(
     samples: Annotated[
         int, typer.Option(min=1, help="Training and held-out frames scored per client, each.")
     ] = 256,
+    clients: Annotated[
+        int | None,
+        typer.Option(min=1, help="Attack only the first N partitions (default: every client)."),
+    ] = None,
     as_json: Annotated[
         bool, typer.Option("--json", help="Print the report as one JSON object.")
     ] = False,
@@ -153,7 +162,7 @@ def membership(
     """Loss-threshold membership inference on the final model: AUC per client and pooled."""
     try:
         report = membership_of_run(
-            run_folder, samples=samples, echo=lambda s: typer.echo(s, err=True)
+            run_folder, samples=samples, clients=clients, echo=lambda s: typer.echo(s, err=True)
         )
     except RunFolderError as err:
         raise typer.BadParameter(str(err), param_hint="'RUN_FOLDER'") from None
