@@ -78,7 +78,7 @@ from umeda_flwr.training import (
     train_local,
     train_pooled,
 )
-from umeda_flwr.upload import layout_of
+from umeda_flwr.upload import layout_of, numpy_state
 
 app = ClientApp()
 # context.state records of the baselines: the `local` client's own model, SCAFFOLD's c_i.
@@ -204,12 +204,8 @@ def _upload(
     layout = layout_of(msg.content)
     if layout is None:
         return ArrayRecord(state)
-    upload = layout.encode(_numpy(received), _numpy(state))
+    upload = layout.encode(numpy_state(received), numpy_state(state))
     return ArrayRecord({k: Array(np.ascontiguousarray(v)) for k, v in upload.items()})
-
-
-def _numpy(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-    return {k: v.detach().cpu().numpy() for k, v in state.items()}
 
 
 def _evaluate_round(msg: Message, context: Context, *, keep_local: bool = False) -> Message:

@@ -51,7 +51,7 @@ from umeda_flwr.config import SUM_MECHANISMS
 from umeda_flwr.messages import SUM_CLIENTS, TRAINED_RECORD
 from umeda_flwr.privacy.spdp import CLIP_ROUNDING, dp_generator
 from umeda_flwr.seeds import derive_seed
-from umeda_flwr.upload import layout_of
+from umeda_flwr.upload import layout_of_round
 
 # The server's noise stream under a test seed: (seed, CENTRAL_STREAM, round), where a client's
 # is (seed, partition id, round) and no partition id reaches 2^32.
@@ -119,7 +119,7 @@ class PrivateSum(StrategyWrapper):
         """The inner strategy's messages, each told how many clients share the noise."""
         self._global = {k: array_values(v) for k, v in arrays.items()}
         messages = list(self.strategy.configure_train(server_round, arrays, config, grid))
-        layout = next((layout_of(m.content) for m in messages if m.has_content()), None)
+        layout = layout_of_round(messages)
         if layout is not None:  # a compact upload: noise what is sent, from its origin
             self._global = layout.reference(self._global)
         self._sampled = len(messages)

@@ -42,7 +42,7 @@ from umeda_flwr.aggregation import array_values
 from umeda_flwr.config import NORM_ACTIONS, UmedaConfig
 from umeda_flwr.privacy.accounting import run_calibration
 from umeda_flwr.privacy.spdp import CLIP_ROUNDING
-from umeda_flwr.upload import UploadLayout, layout_of
+from umeda_flwr.upload import layout_of_round
 
 # Tail of the Gaussian noise norm: an honest client's ||noise|| exceeds
 # sqrt(tr Sigma) + NOISE_TAIL * sigma_max with probability <= exp(-NOISE_TAIL**2 / 2) = e^-50.
@@ -211,7 +211,7 @@ class ReplyValidator:
             record = sent.arrays.get(self.arrayrecord_key)
             if record is not None:
                 self._reference = {k: array_values(v) for k, v in record.items()}
-                layout = _layout(messages)
+                layout = layout_of_round(messages)
                 if layout is not None:  # replies hold the layout's keys, updates from its origin
                     self._reference = layout.reference(self._reference)
         return messages
@@ -383,14 +383,6 @@ def _check_arrays(
         if value.dtype.kind in "fc" and not np.isfinite(value).all():
             bad = int(value.size - np.isfinite(value).sum())
             return NON_FINITE, f"{bad} non-finite value(s) in array '{key}'"
-    return None
-
-
-def _layout(messages: list[Message]) -> UploadLayout | None:
-    """The upload layout the round's train messages ask for (one for all), or None."""
-    for m in messages:
-        if m.has_content():
-            return layout_of(m.content)
     return None
 
 

@@ -10,7 +10,6 @@ from logging import INFO, WARNING
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context, MetricRecord
 from flwr.common import log
@@ -40,7 +39,7 @@ from umeda_flwr.results import RunRecorder, create_run_dir
 from umeda_flwr.sampling import PartitionOrderedGrid, query_partitions
 from umeda_flwr.threads import use_threads
 from umeda_flwr.training import predict, to_tensors
-from umeda_flwr.upload import run_layout
+from umeda_flwr.upload import numpy_state, run_layout
 
 app = ServerApp()
 GLOBAL_METRICS = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
@@ -67,7 +66,7 @@ def main(grid: Grid, context: Context) -> None:
     round_log = RoundLog()
     evaluator = GlobalEvaluator(cfg, run.recorder, round_log)
     layout = run_layout(cfg, model)
-    reference = state if layout is None else layout.reference(_numpy(state))
+    reference = state if layout is None else layout.reference(numpy_state(state))
     rules = rules_from_config(cfg, reference, kernel_keys(state))
     result = RunStrategy(
         strategy,
@@ -232,10 +231,6 @@ def noised_dims(cfg: UmedaConfig, model: torch.nn.Module) -> int:
         keys = list(kernels)
     spectral = kernels if cfg.privacy.upload == "spectral" else set()
     return sum(cfg.diffusion.rank**2 if k in spectral else named[k].numel() for k in keys)
-
-
-def _numpy(state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-    return {k: v.detach().cpu().numpy() for k, v in state.items()}
 
 
 def log_privacy(cfg: UmedaConfig, dims: int, clients: int) -> None:

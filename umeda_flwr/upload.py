@@ -24,7 +24,7 @@ agree whatever their platforms' SVDs would have said.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -174,7 +174,7 @@ def run_layout(cfg: UmedaConfig, model: torch.nn.Module) -> UploadLayout | None:
 
     Its bases are the model's current kernels'; the server builds each round's anew.
     """
-    state = {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()}
+    state = numpy_state(model.state_dict())
     keys = trainable_keys(model, cfg.privacy.trainable)
     spectral = kernel_keys(keys) if cfg.privacy.upload == "spectral" else []
     layout = UploadLayout.build(state, keys, spectral=spectral, rank=cfg.diffusion.rank)
@@ -194,4 +194,14 @@ def layout_of(content: Any) -> UploadLayout | None:
     return UploadLayout.from_records(configs[UPLOAD_RECORD], arrays)
 
 
-__all__ = ["UploadLayout", "layout_of", "run_layout"]
+def layout_of_round(messages: Iterable[Any]) -> UploadLayout | None:
+    """The layout a round's train messages ask for (the same for all), or None: all keys."""
+    return next((layout_of(m.content) for m in messages if m.has_content()), None)
+
+
+def numpy_state(state: Mapping[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    """A state dict as numpy arrays on the CPU (what a layout encodes and decodes)."""
+    return {k: v.detach().cpu().numpy() for k, v in state.items()}
+
+
+__all__ = ["UploadLayout", "layout_of", "layout_of_round", "numpy_state", "run_layout"]
