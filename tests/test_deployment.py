@@ -1,18 +1,21 @@
 """Flower's deployment runtime on loopback: real SuperLink and SuperNode processes (marked).
 
-One TLS SuperLink with SuperNode authentication, its state in a database file, and three
-registered SuperNodes serve the whole module, started by ``umeda_flwr.deploy.local``
-exactly as ``umeda deploy local --tls --auth --database FILE`` does, with a private
-FLWR_HOME and free ports. Every process is stopped by its recorded pid at the end, also
-when a test fails; a sweep for anything that still mentions the module's folder follows.
+One TLS SuperLink with SuperNode authentication and three registered SuperNodes serve the
+module, started by ``umeda_flwr.deploy.local`` exactly as ``umeda deploy local --tls --auth``
+does, with a private FLWR_HOME and free ports. The SuperLink restart test starts its own,
+with its state in a database file (``--database FILE``): flwr's SQLite state makes every
+message slower (a 2-round run here takes ~130 s instead of ~90 s), so only the test that
+needs it pays for it. Every process is stopped by its recorded pid at the end, also when a
+test fails; a sweep for anything that still mentions the deployment's folder follows.
 
-The tests run in file order: one crashes and restarts the SuperLink, the last one kills a
-SuperNode.
+The last test kills a SuperNode, so the tests run in file order.
 """
 
 import json
 import subprocess
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -31,9 +34,9 @@ pytestmark = pytest.mark.deployment
 CONNECTION = "umeda-test"
 
 
-@pytest.fixture(scope="module")
-def deployment(tmp_path_factory):
-    root = tmp_path_factory.mktemp("deploy")
+@contextmanager
+def _local_deployment(root: Path, database: Path | None = None) -> Iterator[Deployment]:
+    """Three registered SuperNodes behind a TLS, authenticating SuperLink; all stopped after."""
     workdir = root / "work"
     try:
         yield start_local(
@@ -44,12 +47,26 @@ def deployment(tmp_path_factory):
             connection=CONNECTION,
             flwr_home=root / "flwr-home",
             cwd=root,
-            database=root / "state" / "superlink.db",
+            database=database,
         )
     finally:
         if (workdir / "deployment.json").exists():
             stop_local(workdir)
         stop_processes_mentioning(str(root))
+
+
+@pytest.fixture(scope="module")
+def deployment(tmp_path_factory):
+    with _local_deployment(tmp_path_factory.mktemp("deploy")) as local:
+        yield local
+
+
+@pytest.fixture
+def restartable(tmp_path_factory):
+    """A deployment of its own whose SuperLink keeps its state in a database file."""
+    root = tmp_path_factory.mktemp("deploy-db")
+    with _local_deployment(root, database=root / "state" / "superlink.db") as local:
+        yield local
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +112,7 @@ def test_connection_is_written_with_the_ca(deployment):
     # The SuperLink serves HTTPS only and was told to refuse unknown SuperNodes.
     superlink = deployment.process("superlink")
     assert "--enable-supernode-auth" in superlink.cmdline
-    assert superlink.cmdline[superlink.cmdline.index("--database") + 1] == deployment.database
+    assert "--database" not in superlink.cmdline  # flwr's default: state in memory
     assert "Uvicorn running on https://" in _log(superlink)
     assert len(deployment.node_ids) == 3
 
@@ -158,9 +175,13 @@ def _online(deployment: Deployment) -> set[int]:
 
 
 def test_a_crashed_superlink_restarts_and_the_run_resumes_to_the_same_result(
-    deployment: Deployment, two_rounds, tmp_path
+    restartable: Deployment, two_rounds, tmp_path
 ):
-    # Prepare: the uninterrupted run's run config, stopped by a SuperLink crash in round 2.
+    # Prepare: the module's uninterrupted run (same partitions, same run config), here
+    # stopped by a SuperLink crash in round 2.
+    deployment = restartable
+    superlink = deployment.process("superlink")
+    assert superlink.cmdline[superlink.cmdline.index("--database") + 1] == deployment.database
     _, whole, _ = two_rounds
     registered = dict(deployment.node_ids)  # the 3 SuperNodes' IDs from their keys
     output = tmp_path / "flwr-run.log"

@@ -36,7 +36,6 @@ import numbers
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from dp_accounting.gaussian_mechanism import get_epsilon_gaussian, get_sigma_gaussian
 from flwr.serverapp import (
     GaussianPrivacyEvent,
     NeighboringRelation,
@@ -107,7 +106,8 @@ def analytic_gaussian_sigma(*, epsilon: float, delta: float, sensitivity: float 
     _check_positive("epsilon", epsilon)
     _check_delta(delta)
     _check_positive("sensitivity", sensitivity)
-    root = float(get_sigma_gaussian(epsilon, delta, tol=1e-15)) * sensitivity
+    root = float(_gaussian_mechanism().get_sigma_gaussian(epsilon, delta, tol=1e-15))
+    root *= sensitivity
     sigma, bump = root, 2.0**-52
     while gaussian_delta(sigma=sigma, epsilon=epsilon, sensitivity=sensitivity) > delta:
         sigma, bump = root * (1.0 + bump), 2.0 * bump
@@ -502,11 +502,22 @@ def _composed_epsilon(events: Iterable[tuple[float, int]], delta: float) -> floa
     multiplier = _composed_multiplier(events)
     if multiplier == math.inf:
         return 0.0
-    root = float(get_epsilon_gaussian(multiplier, delta, tol=1e-13))
+    root = float(_gaussian_mechanism().get_epsilon_gaussian(multiplier, delta, tol=1e-13))
     epsilon, step = root, 1e-13
     while _log_gaussian_delta(multiplier, epsilon) > math.log(delta):
         epsilon, step = root + step, 2.0 * step
     return epsilon
+
+
+def _gaussian_mechanism():
+    """dp-accounting's Gaussian mechanism, imported on first use.
+
+    It imports scipy.signal (about 1 s), which every ClientApp process of a deployment
+    would otherwise pay at start, DP or not.
+    """
+    from dp_accounting import gaussian_mechanism  # noqa: PLC0415 - deferred on purpose
+
+    return gaussian_mechanism
 
 
 def _log_gaussian_delta(multiplier: float, epsilon: float) -> float:
