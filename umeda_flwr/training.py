@@ -126,6 +126,9 @@ class TrainResult:
     loss: float
     num_examples: int
     steps: int
+    # The rows of ``data`` each step trained on (what a gradient-inversion attack scores
+    # its reconstruction against, umeda_flwr/inversion.py).
+    batches: tuple[Tensor, ...] = ()
 
 
 def make_optimizer(
@@ -187,13 +190,14 @@ def train_local(
     if unknown:
         raise ValueError(f"correction names no parameter of the model: {unknown[:3]}")
     order = torch.randperm(len(data), generator=generator)
-    cursor, losses = 0, []
+    cursor, losses, batches = 0, [], []
     size = min(batch_size, len(data))
     for _ in range(steps):
         if cursor + size > len(order):
             order, cursor = torch.randperm(len(data), generator=generator), 0
         index = order[cursor : cursor + size]
         cursor += size
+        batches.append(index)
         batch, pose, location, action = data.take(index)
         if single_view > 0:
             batch = single_stream_view(batch, single_view, generator=generator)
@@ -204,7 +208,9 @@ def train_local(
         optimizer.step()
         # The task loss only (without the proximal term), comparable across strategies.
         losses.append(float(loss.detach()))
-    return TrainResult(loss=float(np.mean(losses)), num_examples=len(data), steps=steps)
+    return TrainResult(
+        loss=float(np.mean(losses)), num_examples=len(data), steps=steps, batches=tuple(batches)
+    )
 
 
 @torch.no_grad()

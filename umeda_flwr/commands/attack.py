@@ -25,6 +25,11 @@ attack_app = typer.Typer(
     no_args_is_help=True,
 )
 
+RunFolder = Annotated[
+    Path, typer.Argument(help="A finished run folder (config.toml, results.json, model.pt).")
+]
+AsJson = Annotated[bool, typer.Option("--json", help="Print the report as one JSON object.")]
+
 MEMBERSHIP_FILE = "membership.json"
 MEMBERSHIP_FIGURE = "membership.png"
 
@@ -145,9 +150,7 @@ def format_membership(report: dict[str, Any]) -> str:
 
 @attack_app.command("membership")
 def membership(
-    run_folder: Annotated[
-        Path, typer.Argument(help="A finished run folder (config.toml, results.json, model.pt).")
-    ],
+    run_folder: RunFolder,
     samples: Annotated[
         int, typer.Option(min=1, help="Training and held-out frames scored per client, each.")
     ] = 256,
@@ -155,21 +158,87 @@ def membership(
         int | None,
         typer.Option(min=1, help="Attack only the first N partitions (default: every client)."),
     ] = None,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Print the report as one JSON object.")
-    ] = False,
+    as_json: AsJson = False,
 ) -> None:
     """Loss-threshold membership inference on the final model: AUC per client and pooled."""
+    _report(
+        run_folder,
+        lambda echo: membership_of_run(run_folder, samples=samples, clients=clients, echo=echo),
+        format_membership,
+        as_json,
+    )
+
+
+@attack_app.command("invert")
+def invert(
+    run_folder: RunFolder,
+    client: Annotated[int, typer.Option("--client", min=0, help="The partition attacked.")],
+    server_round: Annotated[
+        int,
+        typer.Option(
+            "--round",
+            min=1,
+            help="The round whose upload is attacked (1, or one after a kept model).",
+        ),
+    ] = 1,
+    mechanism: Annotated[
+        str | None,
+        typer.Option(
+            help="What protects the upload: none, isotropic, spdp, central or distributed "
+            "(default: the run's privacy.mechanism)."
+        ),
+    ] = None,
+    epsilon: Annotated[
+        float | None, typer.Option(help="The budget (default: the run's privacy.epsilon).")
+    ] = None,
+    batch_size: Annotated[
+        int | None,
+        typer.Option(min=1, help="The client's batch size (default: the run's; 1: best case)."),
+    ] = None,
+    local_steps: Annotated[
+        int | None, typer.Option(min=1, help="The client's local steps (default: the run's).")
+    ] = None,
+    iterations: Annotated[int, typer.Option(min=1, help="Attack steps per restart.")] = 200,
+    restarts: Annotated[int, typer.Option(min=1, help="Attack restarts; the best is kept.")] = 2,
+    as_json: AsJson = False,
+) -> None:
+    """Gradient inversion of one client's upload: what it reveals, against a trivial guess."""
+    from umeda_flwr.commands.invert import format_inversion, inversion_of_run
+
+    _report(
+        run_folder,
+        lambda echo: inversion_of_run(
+            run_folder,
+            client=client,
+            server_round=server_round,
+            mechanism=mechanism,
+            epsilon=epsilon,
+            batch_size=batch_size,
+            local_steps=local_steps,
+            iterations=iterations,
+            restarts=restarts,
+            echo=echo,
+        ),
+        format_inversion,
+        as_json,
+    )
+
+
+def _report(
+    run_folder: Path,
+    attack: Callable[[Callable[[str], None]], dict[str, Any]],
+    formatted: Callable[[dict[str, Any]], str],
+    as_json: bool,
+) -> None:
+    """Run ``attack`` (progress to stderr) and print its report; errors as the CLI's."""
     try:
-        report = membership_of_run(
-            run_folder, samples=samples, clients=clients, echo=lambda s: typer.echo(s, err=True)
-        )
+        report = attack(lambda line: typer.echo(line, err=True))
     except RunFolderError as err:
         raise typer.BadParameter(str(err), param_hint="'RUN_FOLDER'") from None
     except (OSError, ValueError) as err:
         typer.echo(f"Error: cannot attack {run_folder}: {err}", err=True)
         raise typer.Exit(1) from None
-    typer.echo(json.dumps(report) if as_json else format_membership(report))
+    typer.echo(json.dumps(report) if as_json else formatted(report))
 
 
 __all__ = ["attack_app", "format_membership", "membership_of_run"]

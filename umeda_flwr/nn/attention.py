@@ -18,6 +18,9 @@ of the small ``d_h x d_h`` Gram matrix ``M^T M``; see :func:`spectral_gate`.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 
 import torch
 from torch import Tensor, nn
@@ -42,6 +45,8 @@ _REPEATED_RTOL = 1e-9
 # The derivative of sqrt(lambda) is unbounded at 0; it only ever multiplies s_i * s_j <= ratio,
 # so flooring the ratio at 1e-6 keeps it finite and changes the gradient by <= ~1e-6.
 _RATIO_FLOOR = 1e-6
+# Inside :func:`twice_differentiable`: the soft gate runs on plain autograd.
+_TWICE_DIFFERENTIABLE: ContextVar[bool] = ContextVar("twice_differentiable", default=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -108,6 +113,32 @@ class _SoftSpectralGate(torch.autograd.Function):
             kv.reshape(-1, *kv.shape[-2:]), grad_gram2.reshape(-1, *grad_gram2.shape[-2:])
         )
         return grad_kv, None, None
+
+
+@contextmanager
+def twice_differentiable() -> Iterator[None]:
+    """Within it, the soft gate is differentiable twice: plain autograd through ``eigh``.
+
+    :class:`_SoftSpectralGate`'s backward is exact and finite at repeated eigenvalues but
+    is not itself differentiable; what differentiates a gradient (a gradient-inversion
+    attack, umeda_flwr/inversion.py) needs this path instead. Its gradients equal the custom
+    backward's for distinct eigenvalues and are NaN-prone where two coincide; the forward
+    is the same up to the ratio floored at ``_RATIO_FLOOR`` (under 1e-6 of the output).
+    """
+    token = _TWICE_DIFFERENTIABLE.set(True)
+    try:
+        yield
+    finally:
+        _TWICE_DIFFERENTIABLE.reset(token)
+
+
+def _soft_gate_autograd(kv: Tensor, tau: float, beta: float) -> Tensor:
+    wide = kv.to(_GATE_DTYPE)
+    lam, vecs = torch.linalg.eigh(wide.mT @ wide)
+    top = lam[..., -1:].clamp_min(_TOP_FLOOR)
+    ratio = (lam / top).clamp_min(_RATIO_FLOOR**2).sqrt()
+    gate = torch.sigmoid((ratio - tau) / beta)
+    return kv @ ((vecs * gate.unsqueeze(-2)) @ vecs.mT).to(kv.dtype)
 
 
 def _projector(gram: Tensor, mode: str, tau: float, rank: int | None) -> Tensor:
@@ -187,6 +218,8 @@ def spectral_gate(
         raise ValueError(f"soft gate needs beta > 0; got beta={beta!r}")
 
     if mode == "soft":
+        if _TWICE_DIFFERENTIABLE.get():
+            return _soft_gate_autograd(kv, float(tau), float(beta))
         return _SoftSpectralGate.apply(kv, float(tau), float(beta))
     with torch.no_grad():
         wide = kv.detach().to(_GATE_DTYPE)
