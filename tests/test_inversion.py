@@ -151,6 +151,28 @@ def test_chamfer_distance_by_hand():
 def test_match_is_the_minimum_cost_assignment():
     cost = np.array([[5.0, 1.0, 9.0], [1.0, 6.0, 9.0], [9.0, 9.0, 0.0]])
     np.testing.assert_array_equal(match(cost), [1, 0, 2])
+    # Fewer true frames than reconstructions (a stream missing from one): the worst is left.
+    np.testing.assert_array_equal(match(cost[:, :2]), [1, 0, -1])
+
+
+def test_the_sgd_surrogate_is_plain_gradient_steps():
+    cfg = UmedaConfig.from_run_config(TINY)
+    actions = num_actions(cfg)
+    data = to_tensors(load_client(cfg, 0, 2).train)
+    model = build_model(cfg.model, num_actions=actions, seed=3)
+    start = {k: p.detach().clone() for k, p in model.named_parameters()}
+    batch, pose, location, action = data.take(torch.arange(4))
+    task_loss(model(batch), pose, location, action).backward()
+    soft = [(batch, pose, location, F.one_hot(action, actions).float())]
+    got = unrolled_update(
+        model, start, soft, lr=0.1, locator_lr=0.5, weight_decay=0.3, optimizer="sgd"
+    )
+    for key, param in model.named_parameters():
+        rate = 0.5 if key.startswith("wifi_locator.") else 0.1
+        expected = torch.zeros_like(param) if param.grad is None else -rate * param.grad
+        torch.testing.assert_close(got[key].detach(), expected, atol=1e-6, rtol=1e-5)
+    with pytest.raises(ValueError, match="optimizer must be one of"):
+        unrolled_update(model, start, soft, lr=0.1, locator_lr=0.5, weight_decay=0, optimizer="x")
 
 
 @pytest.fixture(scope="module")

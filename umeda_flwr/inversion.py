@@ -46,6 +46,8 @@ ADAM_EPS = 1e-8
 # Added under the square root of AdamW's second moment: sqrt has no derivative at 0 (a
 # parameter whose gradient is exactly 0), and this moves the update by < 1e-7 of lr.
 SQRT_FLOOR = 1e-30
+#: The local training an attacker can unroll (:func:`invert_update`).
+SURROGATES = ("sgd", "adamw")
 # Modalities whose frames are images for the total-variation prior and SSIM.
 IMAGE_MODALITIES = ("wifi-csi", "depth")
 
@@ -94,14 +96,20 @@ def unrolled_update(
     locator_lr: float,
     weight_decay: float,
     create_graph: bool = True,
+    optimizer: str = "adamw",
 ) -> dict[str, Tensor]:
     """``params - start`` after one AdamW step per batch of ``batches``, from ``start``.
+
+    ``optimizer="sgd"`` takes plain gradient steps ``p - lr g`` instead (no moments, no
+    weight decay): the attacker's smooth surrogate, see :func:`invert_update`.
 
     ``start`` names the parameters that train (the rest stay as in ``model``); a batch is
     (inputs, pose, location, action) with the action as class probabilities. The update is
     torch.optim.AdamW's (decoupled weight decay, bias-corrected moments; the Wi-Fi
     locator's parameters at ``locator_lr``), with :data:`SQRT_FLOOR` under the square root.
     """
+    if optimizer not in SURROGATES:
+        raise ValueError(f"optimizer must be one of {SURROGATES}, got {optimizer!r}")
     locator = {f"wifi_locator.{k}" for k, _ in model.wifi_locator.named_parameters()}
     # Leaves of the unrolled graph: every step's gradient is taken with respect to them.
     params = {k: v.detach().clone().requires_grad_(True) for k, v in start.items()}
@@ -121,6 +129,9 @@ def unrolled_update(
                 new[key] = p
                 continue
             rate = locator_lr if key in locator else lr
+            if optimizer == "sgd":
+                new[key] = p - rate * g
+                continue
             m[key] = beta1 * m[key] + (1 - beta1) * g
             v[key] = beta2 * v[key] + (1 - beta2) * g * g
             m_hat = m[key] / (1 - beta1**step)
@@ -163,6 +174,7 @@ def invert_update(
     iterations: int = 200,
     attack_lr: float = 0.05,
     tv: float = 1e-2,
+    surrogate: str = "sgd",
     generator: torch.Generator,
 ) -> Inversion:
     """The dummy frames whose unrolled training best reproduces ``update``.
@@ -173,7 +185,16 @@ def invert_update(
     point real and every stream present). Each entry of ``prior`` is one restart's
     initialization (public frames, ``steps * batch_size`` of them), jittered with
     ``generator``; the restart with the smallest cosine distance wins.
+
+    ``surrogate`` is the training the attacker unrolls: ``"adamw"`` the clients' own, or
+    ``"sgd"`` (default) plain gradient steps. AdamW's first step is ``lr sign(g)`` wherever
+    ``|g| >> eps``: exact, but a step function of the frames, with no gradient for the
+    attack to descend (measured: cosine distance 0.70 after 200 iterations on the default
+    model, CSI SSIM below the attack's own start). The SGD direction ``-g`` is smooth and
+    correlates with ``sign(g)``; it recovered more (docs/running.md).
     """
+    if surrogate not in SURROGATES:
+        raise ValueError(f"surrogate must be one of {SURROGATES}, got {surrogate!r}")
     if not prior:
         raise ValueError("invert_update needs at least one initialization (restart)")
     keys = [k for k in update if k in received]
@@ -184,7 +205,13 @@ def invert_update(
     def update_of(dummy: DummyFrames) -> dict[str, Tensor]:
         batches = _dummy_batches(dummy, template, steps, batch_size)
         return unrolled_update(
-            model, start, batches, lr=lr, locator_lr=locator_lr, weight_decay=weight_decay
+            model,
+            start,
+            batches,
+            lr=lr,
+            locator_lr=locator_lr,
+            weight_decay=weight_decay,
+            optimizer=surrogate,
         )
 
     def image_prior(dummy: DummyFrames) -> Tensor:
@@ -325,12 +352,13 @@ def match(cost: np.ndarray) -> np.ndarray:
     """For each reconstruction (row), the true frame (column) of a minimum-cost assignment.
 
     A batch's order is free (its loss is a mean), so a reconstruction is scored against
-    the frame of its batch the assignment gives it.
+    the frame of its batch the assignment gives it; with fewer columns than rows the rows
+    left over get -1.
     """
     from scipy.optimize import linear_sum_assignment  # noqa: PLC0415
 
     rows, cols = linear_sum_assignment(np.asarray(cost, np.float64))
-    assigned = np.empty(len(rows), dtype=np.int64)
+    assigned = np.full(np.shape(cost)[0], -1, dtype=np.int64)
     assigned[rows] = cols
     return assigned
 
@@ -346,6 +374,7 @@ def point_set(points: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
 __all__ = [
     "IMAGE_MODALITIES",
     "POINT_MODALITIES",
+    "SURROGATES",
     "DummyFrames",
     "Inversion",
     "chamfer_cm",

@@ -200,6 +200,9 @@ def invert(
     ] = None,
     iterations: Annotated[int, typer.Option(min=1, help="Attack steps per restart.")] = 200,
     restarts: Annotated[int, typer.Option(min=1, help="Attack restarts; the best is kept.")] = 2,
+    surrogate: Annotated[
+        str, typer.Option(help="The training the attacker unrolls: sgd or adamw (the clients').")
+    ] = "sgd",
     as_json: AsJson = False,
 ) -> None:
     """Gradient inversion of one client's upload: what it reveals, against a trivial guess."""
@@ -217,6 +220,7 @@ def invert(
             local_steps=local_steps,
             iterations=iterations,
             restarts=restarts,
+            surrogate=surrogate,
             echo=echo,
         ),
         format_inversion,

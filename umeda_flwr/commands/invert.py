@@ -45,6 +45,7 @@ def inversion_of_run(
     local_steps: int | None = None,
     iterations: int = 200,
     restarts: int = 2,
+    surrogate: str = "sgd",
     echo: Callable[[str], None] = lambda _: None,
 ) -> dict[str, Any]:
     """Attack client ``client``'s upload of ``server_round``; writes the JSON and figure."""
@@ -137,6 +138,7 @@ def inversion_of_run(
         locator_lr=cfg.locator_lr(server_round),
         weight_decay=cfg.weight_decay,
         iterations=iterations,
+        surrogate=surrogate,
         generator=generator,
     )
     echo(f"  cosine distance of the reconstruction's update: {inversion.cosine_distance:.4f}")
@@ -154,6 +156,7 @@ def inversion_of_run(
         "attack": {
             "iterations": iterations,
             "restarts": restarts,
+            "surrogate": surrogate,
             "cosine_distance": inversion.cosine_distance,
             "restart_distances": inversion.restart_distances,
         },
@@ -268,6 +271,10 @@ def _scores(inversion, start, truth, public, batch_size, modalities):
     shown: dict[str, Any] = {}
     for name in modalities:
         true = batch.inputs[name].numpy()
+        # A type-C client's frame may lack a stream: score only frames that carry it.
+        valid = batch.present[name].numpy().astype(bool)
+        if not valid.any():
+            continue
         if name in ("wifi-csi", "depth"):
             image = csi_image if name == "wifi-csi" else (lambda x: np.asarray(x, np.float64))
 
@@ -278,28 +285,31 @@ def _scores(inversion, start, truth, public, batch_size, modalities):
 
             mean = np.asarray(public.inputs[name], np.float64).mean(0)
             rows = {
-                "attack": _matched(cost, true, inversion.inputs[name].numpy(), batch_size),
-                "start": _matched(cost, true, start_inputs[name].numpy(), batch_size),
-                "mean": [cost(t, mean) for t in true],
+                "attack": _matched(cost, true, inversion.inputs[name].numpy(), batch_size, valid),
+                "start": _matched(cost, true, start_inputs[name].numpy(), batch_size, valid),
+                "mean": [cost(t, mean) for t in true[valid]],
             }
             scores[name] = _row("SSIM", {k: -np.asarray(v) for k, v in rows.items()}, True)
-            shown[name] = (true[0], inversion.inputs[name][0].numpy(), mean)
+            first = int(valid.argmax())
+            shown[name] = (true[first], inversion.inputs[name][first].numpy(), mean)
         else:
             masks = batch.masks[name].numpy()
-            clouds = [point_set(t, m) for t, m in zip(true, masks, strict=True)]
+            clouds = [
+                point_set(t, m) if ok else None for t, m, ok in zip(true, masks, valid, strict=True)
+            ]
 
             def cost(a, b):
                 return chamfer_cm(a, point_set(b))
 
             rows = {
-                "attack": _matched(cost, clouds, inversion.inputs[name].numpy(), batch_size),
-                "start": _matched(cost, clouds, start_inputs[name].numpy(), batch_size),
+                "attack": _matched(cost, clouds, inversion.inputs[name].numpy(), batch_size, valid),
+                "start": _matched(cost, clouds, start_inputs[name].numpy(), batch_size, valid),
             }
             scores[name] = _row("Chamfer cm", rows, False)
             shown[name] = (
-                clouds[0],
-                point_set(inversion.inputs[name][0].numpy()),
-                point_set(start_inputs[name][0].numpy()),
+                clouds[int(valid.argmax())],
+                point_set(inversion.inputs[name][int(valid.argmax())].numpy()),
+                point_set(start_inputs[name][int(valid.argmax())].numpy()),
             )
 
     def joints_mm(a, b):
@@ -342,16 +352,24 @@ def _scores(inversion, start, truth, public, batch_size, modalities):
     return scores, shown
 
 
-def _matched(cost, true, guess, batch_size) -> list[float]:
-    """Each guess's cost against its true frame under the minimum-cost assignment per batch."""
+def _matched(cost, true, guess, batch_size, valid=None) -> list[float]:
+    """Each guess's cost against its true frame under the minimum-cost assignment per batch.
+
+    ``valid``: the true frames that count (the others are nobody's match); a batch with
+    fewer valid frames than guesses leaves its worst-placed guesses unscored.
+    """
     from umeda_flwr.inversion import match
 
+    valid = np.ones(len(true), bool) if valid is None else np.asarray(valid, bool)
     costs = []
     for begin in range(0, len(true), batch_size):
-        t, g = true[begin : begin + batch_size], guess[begin : begin + batch_size]
-        table = np.array([[cost(t[j], g[i]) for j in range(len(t))] for i in range(len(g))])
+        columns = [j for j in range(begin, min(begin + batch_size, len(true))) if valid[j]]
+        if not columns:
+            continue
+        guesses = range(begin, min(begin + batch_size, len(guess)))
+        table = np.array([[cost(true[j], guess[i]) for j in columns] for i in guesses])
         picked = match(table)
-        costs += [float(table[i, picked[i]]) for i in range(len(g))]
+        costs += [float(table[i, c]) for i, c in enumerate(picked) if c >= 0]
     return costs
 
 
@@ -417,7 +435,8 @@ def format_inversion(report: dict[str, Any]) -> str:
         f"{report['round']}, mechanism {report['mechanism']}{eps}",
         f"upload of {report['local_steps']} step(s) x batch {report['batch_size']} "
         f"({report['frames']} frames); attack: {attack['iterations']} iterations x "
-        f"{attack['restarts']} restart(s), cosine distance {attack['cosine_distance']:.4f}",
+        f"{attack['restarts']} restart(s) unrolling {attack['surrogate']}, cosine distance "
+        f"{attack['cosine_distance']:.4f}",
         "",
         "what      | metric     | attack   | its start | public mean | better than both",
     ]
