@@ -224,3 +224,28 @@ def test_cli_refuses_what_it_cannot_attack(run_folder, tmp_path):
     assert result.exit_code == 1 and "--mechanism must be one of" in result.output
     result = _invert(tmp_path, "--client", "0")
     assert result.exit_code == 2 and "not a finished UMEDA run folder" in result.output
+
+
+def test_cli_sweeps_clients_and_mechanisms_into_one_summary(run_folder):
+    result = _invert(
+        run_folder,
+        *["--client", "0", "--client", "1", "--mechanism", "none", "--mechanism", "isotropic"],
+        *["--batch-size", "1", "--local-steps", "1", "--iterations", "3", "--json"],
+    )
+    assert result.exit_code == 0, result.output
+    sweep = json.loads(result.stdout.strip().splitlines()[-1])
+    assert [(r["partition-id"], r["mechanism"]) for r in sweep["reports"]] == [
+        (0, "none"),
+        (1, "none"),
+        (0, "isotropic"),
+        (1, "isotropic"),
+    ]
+    none = sweep["summary"]["none"]
+    # Client 0 is Wi-Fi only, client 1 LiDAR + mmWave: each input row holds one client.
+    assert none["wifi-csi"]["clients"] == 1 and none["lidar"]["clients"] == 1
+    assert none["pose"]["clients"] == 2
+    poses = [r["scores"]["pose"]["attack"] for r in sweep["reports"][:2]]
+    assert none["pose"]["attack"] == pytest.approx(np.mean(poses))
+    assert 0 <= none["pose"]["beats_start"] <= 2
+    saved = json.loads((run_folder / "inversion-summary.json").read_text())
+    assert saved["summary"] == sweep["summary"]

@@ -172,7 +172,10 @@ def membership(
 @attack_app.command("invert")
 def invert(
     run_folder: RunFolder,
-    client: Annotated[int, typer.Option("--client", min=0, help="The partition attacked.")],
+    clients: Annotated[
+        list[int],
+        typer.Option("--client", min=0, help="The partition attacked (repeat for several)."),
+    ],
     server_round: Annotated[
         int,
         typer.Option(
@@ -181,11 +184,12 @@ def invert(
             help="The round whose upload is attacked (1, or one after a kept model).",
         ),
     ] = 1,
-    mechanism: Annotated[
-        str | None,
+    mechanisms: Annotated[
+        list[str] | None,
         typer.Option(
+            "--mechanism",
             help="What protects the upload: none, isotropic, spdp, central or distributed "
-            "(default: the run's privacy.mechanism)."
+            "(default: the run's privacy.mechanism; repeat for several).",
         ),
     ] = None,
     epsilon: Annotated[
@@ -205,27 +209,35 @@ def invert(
     ] = "sgd",
     as_json: AsJson = False,
 ) -> None:
-    """Gradient inversion of one client's upload: what it reveals, against a trivial guess."""
-    from umeda_flwr.commands.invert import format_inversion, inversion_of_run
+    """Gradient inversion of client uploads: what they reveal, against trivial guesses.
 
-    _report(
-        run_folder,
-        lambda echo: inversion_of_run(
-            run_folder,
-            client=client,
-            server_round=server_round,
-            mechanism=mechanism,
-            epsilon=epsilon,
-            batch_size=batch_size,
-            local_steps=local_steps,
-            iterations=iterations,
-            restarts=restarts,
-            surrogate=surrogate,
-            echo=echo,
-        ),
-        format_inversion,
-        as_json,
-    )
+    Several --client and --mechanism values attack every pair and add a summary per
+    mechanism (inversion-summary.json in the run folder).
+    """
+    from umeda_flwr.commands.invert import format_inversion, inversion_of_run, inversion_sweep
+
+    def attack(echo: Callable[[str], None]) -> dict[str, Any]:
+        def one(client: int, mechanism: str | None) -> dict[str, Any]:
+            return inversion_of_run(
+                run_folder,
+                client=client,
+                server_round=server_round,
+                mechanism=mechanism,
+                epsilon=epsilon,
+                batch_size=batch_size,
+                local_steps=local_steps,
+                iterations=iterations,
+                restarts=restarts,
+                surrogate=surrogate,
+                echo=echo,
+            )
+
+        pairs = [(c, m) for m in mechanisms or [None] for c in clients]
+        if len(pairs) == 1:
+            return one(*pairs[0])
+        return inversion_sweep(run_folder, pairs, one, echo=echo)
+
+    _report(run_folder, attack, format_inversion, as_json)
 
 
 def _report(

@@ -426,7 +426,79 @@ def _cell(value: float | None, width: int) -> str:
     return f"{value:>{width}.3f}" if value is not None else "-".rjust(width)
 
 
+def inversion_sweep(
+    folder: Path,
+    pairs: list[tuple[int, str | None]],
+    attack: Callable[[int, str | None], dict[str, Any]],
+    *,
+    echo: Callable[[str], None] = lambda _: None,
+) -> dict[str, Any]:
+    """Attack every (client, mechanism) pair; the reports and a summary per mechanism.
+
+    For each mechanism and each modality or label: the mean over the attacked clients of
+    the attack's score, its start's and the public mean's, and in how many clients the
+    attack beat its start. Also written to ``inversion-summary.json`` in ``folder``.
+    """
+    reports = []
+    for number, (client, mechanism) in enumerate(pairs, start=1):
+        echo(f"[{number}/{len(pairs)}] partition {client}, mechanism {mechanism or 'the run'}")
+        reports.append(attack(client, mechanism))
+    summary: dict[str, Any] = {}
+    for report in reports:
+        mine = summary.setdefault(report["mechanism"], {})
+        for name, score in report["scores"].items():
+            mine.setdefault(name, []).append(score)
+    table = {}
+    for mechanism, names in summary.items():
+        table[mechanism] = {}
+        for name, scores in names.items():
+            higher = scores[0]["metric"] in ("SSIM", "top-1 %")
+            row = {"metric": scores[0]["metric"], "clients": len(scores)}
+            for key in ("attack", "start", "mean"):
+                values = [s[key] for s in scores if key in s]
+                if values:
+                    row[key] = float(np.mean(values))
+            if all("start" in s for s in scores):
+                row["beats_start"] = sum(
+                    (s["attack"] > s["start"]) if higher else (s["attack"] < s["start"])
+                    for s in scores
+                )
+            table[mechanism][name] = row
+    result = {"run": reports[0]["run"], "reports": reports, "summary": table}
+    path = Path(reports[0]["run"]) / "inversion-summary.json"
+    path.write_text(json.dumps(result, indent=2))
+    result["files"] = [str(path)]
+    return result
+
+
 def format_inversion(report: dict[str, Any]) -> str:
+    """The report as a table (a sweep: every report, then the summary per mechanism)."""
+    if "summary" in report:
+        return _format_sweep(report)
+    return _format_one(report)
+
+
+def _format_sweep(result: dict[str, Any]) -> str:
+    lines = [_format_one({**r, "files": []}).rstrip() + "\n" for r in result["reports"]]
+    lines += [
+        "summary over the attacked clients (means; beats start: clients where the attack "
+        "ended better than its start)",
+        "mechanism   | what      | metric     | clients | attack   | its start | public mean "
+        "| beats start",
+    ]
+    for mechanism, names in result["summary"].items():
+        for name, row in names.items():
+            beats = f"{row['beats_start']} of {row['clients']}" if "beats_start" in row else "-"
+            lines.append(
+                f"{mechanism:<11} | {name:<9} | {row['metric']:<10} | {row['clients']:>7} | "
+                f"{row['attack']:>8.3f} | {_cell(row.get('start'), 9)} | "
+                f"{_cell(row.get('mean'), 11)} | {beats}"
+            )
+    lines += ["", *(f"wrote {f}" for f in result.get("files", []))]
+    return "\n".join(lines)
+
+
+def _format_one(report: dict[str, Any]) -> str:
     """The report as a table: each modality and label, attack vs trivial guess."""
     eps = f" at epsilon {report['epsilon']:g}" if report["epsilon"] else ""
     attack = report["attack"]
@@ -449,4 +521,4 @@ def format_inversion(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["INVERSION_MECHANISMS", "format_inversion", "inversion_of_run"]
+__all__ = ["INVERSION_MECHANISMS", "format_inversion", "inversion_of_run", "inversion_sweep"]
