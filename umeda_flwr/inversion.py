@@ -9,7 +9,9 @@ reproduces the observed update:
 - :func:`unrolled_update`: the client's local training as a differentiable function of
   the frames, ``steps`` AdamW steps from the received weights, step ``k`` on dummy batch
   ``k`` (each step's batch its own frames: the attacker does not know which of the
-  client's frames a step drew, and a batch's order is free);
+  client's frames a step drew, and a batch's order is free), or plain SGD steps, the
+  smooth surrogate the attack unrolls by default (see :func:`invert_update`);
+- :func:`reconstruct`: the generic search (cosine distance, Adam, restarts);
 - :func:`invert_update`: minimizes ``1 - cos(dummy update, observed update)`` plus a
   total-variation prior on the image-like inputs (CSI amplitude maps, depth images) with
   Adam, from ``restarts`` initializations drawn from public frames, and keeps the best;
@@ -18,7 +20,7 @@ reproduces the observed update:
 
 Cosine matching ignores the update's scale, so clipping alone hides nothing; what a DP
 mechanism's noise does to it is what ``umeda attack invert`` measures
-(umeda_flwr/commands/attack.py). Framework-free: torch and numpy only.
+(umeda_flwr/commands/invert.py). Framework-free: torch, numpy, scipy and scikit-image.
 """
 
 from __future__ import annotations
