@@ -70,12 +70,12 @@ from umeda_flwr.threads import use_threads
 from umeda_flwr.training import (
     TensorData,
     TrainResult,
+    client_training,
     evaluate,
     evaluate_groups,
     local_gradient,
     make_optimizer,
     to_tensors,
-    train_local,
     train_pooled,
 )
 from umeda_flwr.upload import layout_of, numpy_state
@@ -158,23 +158,19 @@ def _train_round(
     correction, control = None, None
     if scaffold:
         correction, control = _scaffold(msg.content[SCAFFOLD_C], context, model, train_set)
-    generator = derived_generator(cfg.seed, local.profile.partition_id, server_round)
     modalities = local.profile.sensors.modalities
     if union:
         data, modalities = _union_data(cfg, _partition(context)[1])
         steps = int(config.get(UNION_STEPS, cfg.local_steps))
+        generator = derived_generator(cfg.seed, local.profile.partition_id, server_round)
         result = _train_on_union(cfg, model, data, steps, server_round, generator)
     else:
-        result = train_local(
+        result = client_training(
+            cfg,
             model,
             train_set,
-            steps=cfg.local_steps,
-            batch_size=cfg.batch_size,
-            lr=cfg.round_lr(server_round),
-            locator_lr=cfg.locator_lr(server_round),
-            weight_decay=cfg.weight_decay,
-            generator=generator,
-            single_view=cfg.single_view,
+            partition_id=local.profile.partition_id,
+            server_round=server_round,
             proximal_mu=float(config.get(PROXIMAL_MU, 0.0)),  # FedProx sends it
             correction=correction,
         )

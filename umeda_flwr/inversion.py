@@ -36,7 +36,6 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.func import functional_call
 
-from umeda_flwr.data.types import POINT_MODALITIES
 from umeda_flwr.nn.attention import twice_differentiable
 from umeda_flwr.nn.model import SensorBatch, UmedaModel
 from umeda_flwr.training import task_loss
@@ -375,7 +374,6 @@ def point_set(points: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
 
 __all__ = [
     "IMAGE_MODALITIES",
-    "POINT_MODALITIES",
     "SURROGATES",
     "DummyFrames",
     "Inversion",

@@ -15,9 +15,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from umeda_flwr import metrics
-from umeda_flwr.config import WIFI_LOCATOR_LR_SCALE
+from umeda_flwr.config import WIFI_LOCATOR_LR_SCALE, UmedaConfig
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.nn.model import ModelOutput, SensorBatch, UmedaModel
+from umeda_flwr.seeds import derived_generator
 
 # Squared errors in m^2 are tiny next to the action cross-entropy (a few nats): root-relative
 # joint errors are a few cm, a point cloud's location offset too. Without the weights the
@@ -210,6 +211,39 @@ def train_local(
         losses.append(float(loss.detach()))
     return TrainResult(
         loss=float(np.mean(losses)), num_examples=len(data), steps=steps, batches=tuple(batches)
+    )
+
+
+def client_training(
+    cfg: UmedaConfig,
+    model: UmedaModel,
+    data: TensorData,
+    *,
+    partition_id: int,
+    server_round: int,
+    steps: int | None = None,
+    batch_size: int | None = None,
+    proximal_mu: float = 0.0,
+    correction: dict[str, Tensor] | None = None,
+) -> TrainResult:
+    """Client ``partition_id``'s local training in ``server_round``, as the ClientApp runs it.
+
+    The run's steps, batch size, lr schedules, weight decay and single-stream views, on the
+    client's own seed stream; ``steps`` / ``batch_size`` override the run's (what a
+    gradient-inversion attack replays, umeda_flwr/commands/invert.py).
+    """
+    return train_local(
+        model,
+        data,
+        steps=cfg.local_steps if steps is None else steps,
+        batch_size=cfg.batch_size if batch_size is None else batch_size,
+        lr=cfg.round_lr(server_round),
+        locator_lr=cfg.locator_lr(server_round),
+        weight_decay=cfg.weight_decay,
+        generator=derived_generator(cfg.seed, partition_id, server_round),
+        single_view=cfg.single_view,
+        proximal_mu=proximal_mu,
+        correction=correction,
     )
 
 

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-INVERSION_MECHANISMS = ("none", "isotropic", "spdp", "central", "distributed")
+from umeda_flwr.config import MECHANISMS
 
 
 def inversion_of_run(
@@ -55,8 +55,7 @@ def inversion_of_run(
     from umeda_flwr.data.federation import load_client, load_global, num_actions
     from umeda_flwr.inversion import invert_update
     from umeda_flwr.nn.model import feature_seed, trainable_keys, trained_keys
-    from umeda_flwr.seeds import derived_generator
-    from umeda_flwr.training import to_tensors, train_local
+    from umeda_flwr.training import client_training, to_tensors
 
     run = load_run(folder)
     cfg = run.cfg
@@ -65,8 +64,8 @@ def inversion_of_run(
     if not 1 <= server_round <= cfg.num_server_rounds:
         raise ValueError(f"--round {server_round}: the run has rounds 1..{cfg.num_server_rounds}")
     mechanism = cfg.privacy.mechanism if mechanism is None else mechanism
-    if mechanism not in INVERSION_MECHANISMS:
-        raise ValueError(f"--mechanism must be one of {INVERSION_MECHANISMS}, got {mechanism!r}")
+    if mechanism not in MECHANISMS:
+        raise ValueError(f"--mechanism must be one of {MECHANISMS}, got {mechanism!r}")
     epsilon = cfg.privacy.epsilon if epsilon is None else float(epsilon)
     if epsilon <= 0:
         raise ValueError(f"--epsilon must be > 0, got {epsilon}")
@@ -85,16 +84,14 @@ def inversion_of_run(
     trainable = set(trainable_keys(model, cfg.privacy.trainable))
     for name, param in model.named_parameters():
         param.requires_grad_(name in trainable)
-    result = train_local(
+    result = client_training(
+        cfg,
         model,
         train_set,
+        partition_id=client,
+        server_round=server_round,
         steps=local_steps,
         batch_size=batch_size,
-        lr=cfg.round_lr(server_round),
-        locator_lr=cfg.locator_lr(server_round),
-        weight_decay=cfg.weight_decay,
-        generator=derived_generator(cfg.seed, client, server_round),
-        single_view=cfg.single_view,
     )
     sent = {k: v.detach().clone() for k, v in model.state_dict().items()}
     modalities = local.profile.sensors.modalities
@@ -521,4 +518,4 @@ def _format_one(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["INVERSION_MECHANISMS", "format_inversion", "inversion_of_run", "inversion_sweep"]
+__all__ = ["format_inversion", "inversion_of_run", "inversion_sweep"]

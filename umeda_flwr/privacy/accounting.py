@@ -512,8 +512,8 @@ def _composed_epsilon(events: Iterable[tuple[float, int]], delta: float) -> floa
 def _gaussian_mechanism():
     """dp-accounting's Gaussian mechanism, imported on first use.
 
-    It imports scipy.signal (about 1 s), which every ClientApp process of a deployment
-    would otherwise pay at start, DP or not.
+    It imports scipy.signal (0.6 s of a ClientApp's 2.7 s import, measured with -X
+    importtime), which every ClientApp process would otherwise pay at start, DP or not.
     """
     from dp_accounting import gaussian_mechanism  # noqa: PLC0415 - deferred on purpose
 
