@@ -39,7 +39,9 @@ def experiment(
     run: Annotated[
         bool,
         typer.Option(
-            help="--no-run: start no run; only reuse runs and rewrite summary.csv and plots."
+            help="--no-run: start no run; only reuse runs, analyze the run folders present "
+            "([membership] / [invert] / [alignment] of _experiment.toml) and rewrite "
+            "summary.csv and plots."
         ),
     ] = True,
     app: Annotated[

@@ -11,6 +11,9 @@ the experiment's own settings (all optional)::
     x-label = "epsilon"        # sweep axis label; methods named "<series>@<x>.toml"
     target-loc-rmse-cm = 110   # comm: rounds and bytes until the global RMSE reaches it
     test-missing = [0.0, 0.5]  # missing: re-evaluate the final models with streams dropped
+    [membership]               # attack or analyze every finished run's folder
+    [invert]                   #   (umeda_flwr/experiment/probes.py); each table holds
+    [alignment]                #   the command's options and ``methods``
 
 Seed ``k`` sets ``seed = k`` and ``privacy.test-seed = k`` (reproducible DP noise), so
 the same seed gives the same numbers on the same machine. Each run goes through

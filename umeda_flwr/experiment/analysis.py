@@ -179,6 +179,12 @@ def write_analyses(
         written += write_comm(experiment, runs, out)
     if experiment.test_missing:
         written += write_missing(experiment, runs, out, echo=echo)
+    if "membership" in experiment.analyses:
+        written.append(write_membership(runs, out / "membership.csv"))
+    if "invert" in experiment.analyses:
+        written.append(write_inversion(runs, out / "inversion.csv"))
+    if "alignment" in experiment.analyses:
+        written += write_alignment(runs, out)
     return written
 
 
@@ -347,6 +353,167 @@ def write_missing(
     return [_write_csv(out / "missing.csv", fields, rows), png]
 
 
+def _analyzed(
+    runs: Mapping[str, list[dict[str, Any]]], name: str
+) -> Iterable[tuple[str, Mapping[str, Any], dict[str, Any]]]:
+    """(method, record, report) of every run that holds analysis ``name``."""
+    from umeda_flwr.experiment.probes import analysis_of
+
+    for method, records in runs.items():
+        for record in records:
+            report = analysis_of(record, name)
+            if report is not None:
+                yield method, record, report
+
+
+def _run_columns(method: str, record: Mapping[str, Any]) -> dict[str, Any]:
+    """Which run a row is of: method, seed, the run's privacy and its own final scores."""
+    config = record["config"]
+    mechanism = config.get("privacy.mechanism", "none")
+    scores = global_metrics(record)
+    return {
+        "method": method,
+        "seed": config["seed"],
+        "run_mechanism": mechanism,
+        "run_epsilon": "" if mechanism == "none" else config["privacy.epsilon"],
+        "mpjpe_mm": scores["mpjpe_mm"],
+        "top1": scores["top1"],
+        "mean_predictor_mpjpe_mm": float(record["final"]["mean_predictor_mpjpe_mm"]),
+    }
+
+
+def write_membership(runs: Mapping[str, list[dict[str, Any]]], path: Path) -> Path:
+    """``membership.csv``: the loss-threshold attack's AUC on each run's final model.
+
+    One row per run: pooled AUC and advantage, the mean and worst client, each profile.
+    """
+    rows, profiles = [], set()
+    for method, record, report in _analyzed(runs, "membership"):
+        row = {
+            **_run_columns(method, record),
+            "auc": report["pooled"]["auc"],
+            "advantage": report["pooled"]["advantage"],
+            "mean_client_auc": report["mean_client_auc"],
+            "max_client_advantage": report["max_client_advantage"],
+        }
+        for profile, scores in report["profiles"].items():
+            row[f"auc_{profile}"] = scores["auc"]
+            profiles.add(profile)
+        rows.append(row)
+    fields = [
+        *_RUN_FIELDS,
+        "auc",
+        "advantage",
+        "mean_client_auc",
+        "max_client_advantage",
+        *[f"auc_{p}" for p in sorted(profiles)],
+    ]
+    return _write_csv(path, fields, rows)
+
+
+def write_inversion(runs: Mapping[str, list[dict[str, Any]]], path: Path) -> Path:
+    """``inversion.csv``: per run, mechanism and stream, the attack against its trivial guesses.
+
+    ``attack``, ``start`` (the attack's own starting frames) and ``mean`` (the public
+    frames' mean) are means over the attacked clients; ``beats_start`` counts the clients
+    where the attack did better than its start.
+    """
+    rows = []
+    for method, record, report in _analyzed(runs, "invert"):
+        epsilon = {r["mechanism"]: r["epsilon"] for r in report["reports"]}
+        for mechanism, streams in report["summary"].items():
+            for stream, score in streams.items():
+                rows.append(
+                    {
+                        **_run_columns(method, record),
+                        "mechanism": mechanism,
+                        "epsilon": "" if epsilon.get(mechanism) is None else epsilon[mechanism],
+                        "stream": stream,
+                        **score,
+                    }
+                )
+    fields = [
+        *_RUN_FIELDS,
+        "mechanism",
+        "epsilon",
+        "stream",
+        "metric",
+        "clients",
+        "attack",
+        "start",
+        "mean",
+        "beats_start",
+    ]
+    return _write_csv(path, fields, rows)
+
+
+def write_alignment(runs: Mapping[str, list[dict[str, Any]]], out: Path) -> list[Path]:
+    """``alignment.csv`` (MMD per run and kept round) and ``alignment.png`` (over rounds).
+
+    The figure shows each method's mean over seeds of the mean pairwise MMD between
+    clients, with the seeds' standard deviation as error bars.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, curves = [], {}
+    for method, record, report in _analyzed(runs, "alignment"):
+        for entry in report["rounds"]:
+            rows.append(
+                {
+                    **_run_columns(method, record),
+                    "round": entry["round"],
+                    "mean_pairwise": entry["mean_pairwise"],
+                    "within_profile": entry["within_profile"],
+                    "across_profile": entry["across_profile"],
+                    "mmd_to_pooled_mean": float(np.mean(entry["mmd_to_pooled"])),
+                }
+            )
+            curves.setdefault(method, {}).setdefault(entry["round"], []).append(
+                entry["mean_pairwise"]
+            )
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for method, by_round in curves.items():
+        x = sorted(by_round)
+        stats = [_mean_std(by_round[r]) for r in x]
+        ax.errorbar(
+            x,
+            [m for m, _ in stats],
+            yerr=[s for _, s in stats],
+            marker="o",
+            capsize=3,
+            label=f"{method} ({len(by_round[x[-1]])} seeds)",
+        )
+    ax.set_xlabel("round")
+    ax.set_ylabel("MMD between clients (mean over pairs)")
+    ax.set_title("cross-client discrepancy of the encoder's embeddings")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    png = _save_figure(fig, out / "alignment.png")
+    fields = [
+        *_RUN_FIELDS,
+        "round",
+        "mean_pairwise",
+        "within_profile",
+        "across_profile",
+        "mmd_to_pooled_mean",
+    ]
+    return [_write_csv(out / "alignment.csv", fields, rows), png]
+
+
+_RUN_FIELDS = [
+    "method",
+    "seed",
+    "run_mechanism",
+    "run_epsilon",
+    "mpjpe_mm",
+    "top1",
+    "mean_predictor_mpjpe_mm",
+]
+
+
 __all__ = [
     "METRICS",
     "SUMMARY_COLUMNS",
@@ -357,6 +524,9 @@ __all__ = [
     "rounds_to_target",
     "summarize",
     "total_bytes",
+    "write_alignment",
     "write_analyses",
+    "write_inversion",
+    "write_membership",
     "write_summary",
 ]

@@ -27,6 +27,7 @@ from umeda_flwr.experiment.analysis import (
     write_analyses,
     write_summary,
 )
+from umeda_flwr.experiment.probes import analyze_runs
 from umeda_flwr.experiment.spec import (
     LOCATION_KEYS,
     Experiment,
@@ -143,8 +144,9 @@ def run_experiment(
 ) -> list[dict[str, Any]]:
     """Run every (method, seed) not yet done, then write the summary; the summary rows.
 
-    With ``run=False`` nothing is run: runs are only reused, and the summary and plots
-    are rewritten from the runs present.
+    With ``run=False`` no run is started: runs are only reused, the experiment's analyses
+    (:mod:`~umeda_flwr.experiment.probes`) run on the run folders present, and the summary
+    and plots are rewritten.
     """
     chosen = _choose(experiment, methods)
     n_seeds = experiment.seeds if seeds is None else seeds
@@ -191,13 +193,15 @@ def run_experiment(
                 record = _run_one(runner, experiment, config, work, rid)
             except ExperimentError as err:  # the other runs can still go on
                 echo(f"{prefix}: FAILED: {err}")
-                failed.append(rid)
+                failed.append(f"run {rid}")
                 continue
             target.write_text(json.dumps(record, indent=1))
             echo(f"{prefix}: done in {record['experiment']['wall_s']:.0f} s: {_brief(record)}")
     finally:
         if runner is not None:
             runner.close()
+    if experiment.analyses:
+        failed += analyze_runs(experiment, out, echo=echo)
     runs = load_runs(out, [m.name for m in experiment.methods])
     rows = summarize(experiment, runs)
     write_summary(out / "summary.csv", rows)
@@ -205,7 +209,7 @@ def run_experiment(
     for path in write_analyses(experiment, out, runs, rows, echo=echo):
         echo(f"wrote {path}")
     if failed:
-        raise ExperimentError(f"{len(failed)} run(s) failed: {', '.join(failed)}")
+        raise ExperimentError(f"{len(failed)} failed: {', '.join(failed)}")
     return rows
 
 

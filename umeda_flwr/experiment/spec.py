@@ -21,6 +21,25 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 SETTINGS_FILE = "_experiment.toml"
 SETTINGS_KEYS = {"base", "supernodes", "seeds", "x-label", "target-loc-rmse-cm", "test-missing"}
+# Tables of _experiment.toml that attack or analyze every finished run's model
+# (umeda_flwr/experiment/probes.py), with the keys each accepts. Every one takes
+# ``methods``: the methods whose runs it analyzes (default: all).
+ANALYSIS_KEYS = {
+    "membership": {"methods", "samples", "clients"},
+    "invert": {
+        "methods",
+        "clients",
+        "round",
+        "mechanisms",
+        "epsilon",
+        "batch-size",
+        "local-steps",
+        "iterations",
+        "restarts",
+        "surrogate",
+    },
+    "alignment": {"methods", "samples"},
+}
 # Keys that name where a run writes, not what it computes (ignored when reusing a run).
 LOCATION_KEYS = ("output-dir", "run-name")
 
@@ -67,6 +86,13 @@ class Experiment:
     target_loc_rmse_cm: float | None = None
     test_missing: tuple[float, ...] = ()
     base: dict[str, Any] = field(default_factory=dict)
+    # Analysis name (a key of ANALYSIS_KEYS) -> its settings table, in file order.
+    analyses: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def analyzed_methods(self, analysis: str) -> list[str]:
+        """The methods whose runs ``analysis`` analyzes (its ``methods``, default all)."""
+        chosen = self.analyses[analysis].get("methods")
+        return list(chosen) if chosen else [m.name for m in self.methods]
 
 
 def read_overrides(path: Path) -> dict[str, Any]:
@@ -88,7 +114,7 @@ def load_experiment(folder: Path) -> Experiment:
     if (folder / SETTINGS_FILE).is_file():
         with (folder / SETTINGS_FILE).open("rb") as f:
             settings = tomllib.load(f)
-    unknown = sorted(set(settings) - SETTINGS_KEYS)
+    unknown = sorted(set(settings) - SETTINGS_KEYS - set(ANALYSIS_KEYS))
     if unknown:
         raise ExperimentError(f"{folder / SETTINGS_FILE}: unknown keys {unknown}")
     bases = settings.get("base", [])
@@ -102,6 +128,7 @@ def load_experiment(folder: Path) -> Experiment:
     ]
     if not methods:
         raise ExperimentError(f"{folder} has no method files (*.toml)")
+    analyses = _analyses(settings, folder / SETTINGS_FILE, {m.name for m in methods})
     target = settings.get("target-loc-rmse-cm")
     return Experiment(
         name=folder.name,
@@ -113,7 +140,35 @@ def load_experiment(folder: Path) -> Experiment:
         target_loc_rmse_cm=None if target is None else float(target),
         test_missing=tuple(float(r) for r in settings.get("test-missing", ())),
         base=base,
+        analyses=analyses,
     )
+
+
+def _analyses(
+    settings: Mapping[str, Any], where: Path, methods: set[str]
+) -> dict[str, dict[str, Any]]:
+    """The analysis tables of ``settings``, checked: known keys, methods that exist."""
+    analyses = {}
+    for name in (k for k in settings if k in ANALYSIS_KEYS):
+        table = settings[name]
+        if not isinstance(table, dict):
+            raise ExperimentError(f"{where}: [{name}] must be a table, got {table!r}")
+        unknown = sorted(set(table) - ANALYSIS_KEYS[name])
+        if unknown:
+            raise ExperimentError(
+                f"{where}: [{name}] has unknown keys {unknown}; it takes "
+                f"{sorted(ANALYSIS_KEYS[name])}"
+            )
+        missing = sorted(set(table.get("methods", ())) - methods)
+        if missing:
+            raise ExperimentError(
+                f"{where}: [{name}] methods {missing} have no method file; there are "
+                f"{sorted(methods)}"
+            )
+        if name == "invert" and not table.get("clients"):
+            raise ExperimentError(f"{where}: [invert] needs clients = [partition IDs]")
+        analyses[name] = dict(table)
+    return analyses
 
 
 def app_defaults(app: Path) -> dict[str, Any]:
@@ -151,6 +206,7 @@ def _flat(table: dict[str, Any], where: str) -> dict[str, Any]:
 
 
 __all__ = [
+    "ANALYSIS_KEYS",
     "LOCATION_KEYS",
     "SETTINGS_FILE",
     "Experiment",
