@@ -1,8 +1,11 @@
 """Baseline strategies of the paper's main table, on Flower's own strategies where they exist.
 
-- ``fedavg`` / ``fedprox`` / ``fedadam``: Flower's :class:`FedAvg` and :class:`FedProx`
-  unchanged, and FedAdam in the global model's dtypes (:class:`FedAdamSameDtypes`). The
-  run's wrapper strategy sorts their replies, so the same seed gives the same numbers.
+- ``fedavg`` / ``fedprox`` / ``fedmedian``: Flower's :class:`FedAvg`, :class:`FedProx`
+  and :class:`FedMedian` unchanged; ``fedadam`` / ``fedyogi`` / ``fedavgm``: Flower's
+  server optimizers in the global model's dtypes, with their server state (moments,
+  momentum) in checkpoints (:class:`FedAdamSameDtypes`, :class:`FedYogiSameDtypes`,
+  :class:`FedAvgMSameDtypes`). The run's wrapper strategy sorts their replies, so the same
+  seed gives the same numbers.
 - ``scaffold``: :class:`ScaffoldStrategy`, control variates (Karimireddy et al. 2020,
   option I): the server's ``c`` travels with the train message, each client keeps its
   ``c_i`` in ``context.state`` and replies with ``delta c_i`` beside its model.
@@ -28,7 +31,7 @@ import torch
 from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 from flwr.common import log
 from flwr.serverapp import Grid
-from flwr.serverapp.strategy import FedAdam, FedAvg
+from flwr.serverapp.strategy import FedAdam, FedAvg, FedAvgM, FedYogi
 
 from umeda_flwr.messages import (
     CENTRALIZED,
@@ -53,19 +56,22 @@ def routed(messages: Iterable[Message], action: str) -> list[Message]:
     ]
 
 
-class FedAdamSameDtypes(FedAdam):
-    """Flower's FedAdam, with what it aggregates cast back to the global model's dtypes.
+class SameDtypes:
+    """Mixin for Flower's server optimizers: the aggregate in the global model's dtypes.
 
     Flower's FedAdam multiplies by a numpy float64 scalar, which under numpy 2 promotes a
     float32 model to float64; clients then reply float32 arrays that no longer match the
-    global model, and reply validation drops them all. Its moments are its server state.
+    global model, and reply validation drops them all. Every server optimizer gets the
+    cast, so none can drift into another dtype.
     """
+
+    current_arrays: ArrayRecord | None
 
     def aggregate_train(
         self, server_round: int, replies: Iterable[Message]
     ) -> tuple[ArrayRecord | None, MetricRecord | None]:
-        """FedAdam's step, in the global model's dtypes."""
-        arrays, metrics = super().aggregate_train(server_round, replies)
+        """The strategy's step, cast back to the dtypes of the model it started from."""
+        arrays, metrics = super().aggregate_train(server_round, replies)  # type: ignore[misc]
         reference = self.current_arrays
         if arrays is None or reference is None:
             return arrays, metrics
@@ -75,8 +81,15 @@ class FedAdamSameDtypes(FedAdam):
         }
         return ArrayRecord(cast), metrics
 
+
+class _Moments:
+    """FedOpt's server state: the first and second moments (None before round 1)."""
+
+    m_t: dict[str, np.ndarray] | None
+    v_t: dict[str, np.ndarray] | None
+
     def state_dict(self) -> dict[str, Any]:
-        """The first and second moments (None before the first round)."""
+        """The moments, as tensors."""
         return {
             "fedopt": {
                 name: None if value is None else {k: torch.from_numpy(v) for k, v in value.items()}
@@ -88,6 +101,45 @@ class FedAdamSameDtypes(FedAdam):
         """Restore what :meth:`state_dict` returned."""
         for name, value in state["fedopt"].items():
             setattr(self, name, None if value is None else {k: v.numpy() for k, v in value.items()})
+
+
+class FedAdamSameDtypes(SameDtypes, _Moments, FedAdam):
+    """Flower's FedAdam in the global model's dtypes; its moments are its server state."""
+
+
+class FedYogiSameDtypes(SameDtypes, _Moments, FedYogi):
+    """Flower's FedYogi in the global model's dtypes; its moments are its server state."""
+
+
+class FedAvgMSameDtypes(SameDtypes, FedAvgM):
+    """Flower's FedAvgM in the global model's dtypes; its momentum is its server state.
+
+    Flower's FedAvgM takes the model of its first round as its start and then its own
+    result; here every round starts from the model the clients were sent, so that a
+    wrapper which changes the aggregate (noise on the sum, a compact upload) or a resumed
+    run cannot leave its pseudo-gradient measured from a stale model.
+    """
+
+    def configure_train(
+        self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
+    ) -> Iterable[Message]:
+        """Flower's FedAvgM round, from the model this round sends."""
+        self.current_arrays = arrays
+        return super().configure_train(server_round, arrays, config, grid)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The server momentum, one tensor per array in the model's order (None at first)."""
+        momentum = self.momentum_vector
+        return {
+            "fedavgm": {
+                "momentum": None if momentum is None else [torch.from_numpy(m) for m in momentum]
+            }
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        momentum = state["fedavgm"]["momentum"]
+        self.momentum_vector = None if momentum is None else [m.numpy() for m in momentum]
 
 
 def _weight(content: RecordDict, key: str) -> float:
@@ -304,7 +356,10 @@ class CentralizedStrategy(FedAvg):
 __all__ = [
     "CentralizedStrategy",
     "FedAdamSameDtypes",
+    "FedAvgMSameDtypes",
+    "FedYogiSameDtypes",
     "LocalStrategy",
+    "SameDtypes",
     "ScaffoldStrategy",
     "routed",
 ]

@@ -13,11 +13,13 @@ from collections.abc import Callable
 from logging import WARNING
 
 from flwr.common import log
-from flwr.serverapp.strategy import FedAvg, FedProx, Strategy
+from flwr.serverapp.strategy import FedAvg, FedMedian, FedProx, Strategy
 
 from strategies.baselines import (
     CentralizedStrategy,
     FedAdamSameDtypes,
+    FedAvgMSameDtypes,
+    FedYogiSameDtypes,
     LocalStrategy,
     ScaffoldStrategy,
 )
@@ -92,6 +94,27 @@ def _fedadam(cfg: UmedaConfig) -> Strategy:
     return FedAdamSameDtypes(
         eta=cfg.baseline.server_lr, tau=cfg.baseline.server_tau, **sampling_kwargs(cfg)
     )
+
+
+@register("fedyogi")
+def _fedyogi(cfg: UmedaConfig) -> Strategy:
+    return FedYogiSameDtypes(
+        eta=cfg.baseline.server_lr, tau=cfg.baseline.server_tau, **sampling_kwargs(cfg)
+    )
+
+
+@register("fedavgm")
+def _fedavgm(cfg: UmedaConfig) -> Strategy:
+    return FedAvgMSameDtypes(
+        server_learning_rate=1.0,
+        server_momentum=cfg.baseline.server_momentum,
+        **sampling_kwargs(cfg),
+    )
+
+
+@register("fedmedian")
+def _fedmedian(cfg: UmedaConfig) -> Strategy:
+    return FedMedian(**sampling_kwargs(cfg))
 
 
 @register("scaffold")
@@ -185,6 +208,8 @@ MEAN_STRATEGIES = (
     "fedavg",
     "fedprox",
     "fedadam",
+    "fedyogi",
+    "fedavgm",
     "umeda",
     "umeda-no-sglt",
     "umeda-no-diffgno",

@@ -15,7 +15,7 @@ from flwr.app import (
     MetricRecord,
     RecordDict,
 )
-from flwr.serverapp.strategy import FedAdam, FedAvg, FedProx
+from flwr.serverapp.strategy import FedAdam, FedAvg, FedAvgM, FedMedian, FedProx, FedYogi
 
 from clients.client_app import CONTROL_RECORD, _scaffold
 from strategies import build_strategy
@@ -121,6 +121,16 @@ def test_registry_builds_every_baseline_with_flowers_strategies():
     assert isinstance(build_strategy(_cfg(strategy="centralized")), CentralizedStrategy)
     dp = build_strategy(_cfg(strategy="dp-fedavg", **{"privacy.mechanism": "isotropic"}))
     assert type(dp) is FedAvg
+    yogi = build_strategy(
+        _cfg(strategy="fedyogi", **{"baseline.server-lr": 0.05, "baseline.server-tau": 0.01})
+    )
+    assert isinstance(yogi, FedYogi) and yogi.eta == 0.05 and yogi.tau == 0.01
+    avgm = build_strategy(_cfg(strategy="fedavgm", **{"baseline.server-momentum": 0.5}))
+    assert isinstance(avgm, FedAvgM) and avgm.server_momentum == 0.5
+    assert avgm.server_learning_rate == 1.0
+    assert type(build_strategy(_cfg(strategy="fedmedian"))) is FedMedian
+    with pytest.raises(ConfigError, match="baseline.server-momentum"):
+        _cfg(strategy="fedavgm", **{"baseline.server-momentum": 1.0})
 
 
 @pytest.mark.parametrize(
@@ -401,12 +411,43 @@ def test_train_pooled_draws_from_every_dataset():
     assert isinstance(datasets[0], TensorData)
 
 
-def test_fedadam_keeps_the_global_models_float32(task_identity):
+@pytest.mark.parametrize("name", ["fedadam", "fedyogi", "fedavgm"])
+def test_server_optimizers_keep_the_global_models_float32(task_identity, name):
     # Flower's FedAdam promotes to float64 under numpy 2; clients reply float32.
-    strategy = build_strategy(_cfg(strategy="fedadam"))
+    strategy = build_strategy(_cfg(strategy=name))
     glob = {"w": np.array([1.0, 2.0], np.float32)}
     strategy.configure_train(1, _rec(glob), ConfigRecord(), FakeGrid([1, 2]))
     replies = [_reply({"w": np.array([2.0, 0.0], np.float32)}, 1, i, i) for i in (1, 2)]
     arrays, _ = strategy.aggregate_train(1, replies)
     assert arrays["w"].numpy().dtype == np.float32
     assert not np.array_equal(arrays["w"].numpy(), glob["w"])
+
+
+def test_fedavgm_steps_with_momentum_from_the_model_each_round_sends(task_identity):
+    strategy = build_strategy(_cfg(strategy="fedavgm", **{"baseline.server-momentum": 0.5}))
+
+    def round_(server_round, sent, means):
+        strategy.configure_train(server_round, _rec(sent), ConfigRecord(), FakeGrid([1, 2]))
+        replies = [_reply({"w": np.asarray(m, np.float32)}, 1, i, i) for i, m in enumerate(means)]
+        return strategy.aggregate_train(server_round, replies)[0]["w"].numpy()
+
+    x0 = np.array([1.0, 2.0], np.float32)
+    x1 = round_(1, {"w": x0}, [[2.0, 0.0], [4.0, 2.0]])  # mean [3, 1]: g1 = x0 - mean
+    g1 = x0 - np.array([3.0, 1.0])
+    np.testing.assert_allclose(x1, x0 - g1)  # the first step is FedAvg's
+    # The server sends something else than its own result (a wrapper changed it): the
+    # pseudo-gradient is measured from what was sent.
+    sent = x1 + 1.0
+    x2 = round_(2, {"w": sent}, [[0.0, 0.0], [2.0, 2.0]])  # mean [1, 1]
+    g2 = sent - np.array([1.0, 1.0])
+    np.testing.assert_allclose(x2, sent - (0.5 * g1 + g2), rtol=1e-6)
+
+
+def test_fedmedian_takes_the_coordinate_median_of_the_replies(task_identity):
+    strategy = build_strategy(_cfg(strategy="fedmedian"))
+    strategy.configure_train(
+        1, _rec({"w": np.zeros(2, np.float32)}), ConfigRecord(), FakeGrid([1, 2, 3])
+    )
+    values = ([0.0, 10.0], [1.0, -5.0], [100.0, 0.0])
+    replies = [_reply({"w": np.asarray(v, np.float32)}, 1, i, i) for i, v in enumerate(values)]
+    np.testing.assert_array_equal(strategy.aggregate_train(1, replies)[0]["w"].numpy(), [1.0, 0.0])

@@ -18,7 +18,7 @@ from flwr.serverapp.strategy import FedAdam
 from flwr.supercore.task_identity import TaskIdentity
 
 from clients import client_app, spdp_mod
-from strategies.baselines import FedAdamSameDtypes
+from strategies.baselines import FedAdamSameDtypes, FedAvgMSameDtypes, FedYogiSameDtypes
 from strategies.run import RunStrategy
 from tests.support import LocalGrid
 from umeda_flwr import server_app
@@ -254,6 +254,20 @@ def _cfg_record(d):
     from flwr.app import ConfigRecord
 
     return ConfigRecord(d)
+
+
+def test_fedyogi_moments_and_fedavgm_momentum_survive_a_checkpoint():
+    yogi = FedYogiSameDtypes()
+    yogi.m_t, yogi.v_t = {"w": np.ones(2, np.float32)}, {"w": np.full(2, 3.0, np.float32)}
+    fresh = FedYogiSameDtypes()
+    restore_strategy_state(fresh, strategy_state(yogi))
+    np.testing.assert_array_equal(fresh.v_t["w"], yogi.v_t["w"])
+    avgm = FedAvgMSameDtypes(server_momentum=0.9)
+    assert strategy_state(avgm) == {"fedavgm": {"momentum": None}}
+    avgm.momentum_vector = [np.ones(2, np.float32), np.arange(3, dtype=np.float32)]
+    fresh = FedAvgMSameDtypes(server_momentum=0.9)
+    restore_strategy_state(fresh, strategy_state(avgm))
+    assert [m.tolist() for m in fresh.momentum_vector] == [[1.0, 1.0], [0.0, 1.0, 2.0]]
 
 
 def test_fedadam_moments_survive_a_checkpoint():

@@ -35,6 +35,9 @@ MAIN_METHODS = {
     "fedavg",
     "fedprox",
     "fedadam",
+    "fedyogi",
+    "fedavgm",
+    "fedmedian",
     "scaffold",
     "dp-fedavg",
     "umeda",
@@ -64,7 +67,8 @@ def test_main_has_every_method_with_three_seeds_and_states_privacy():
         assert "privacy.mechanism" in m.overrides, m.name
     defaults = app_defaults(ROOT)
     configs = {m.name: resolve(experiment, m, 0, defaults) for m in experiment.methods}
-    for name in ("fedavg", "fedprox", "fedadam", "scaffold", "dp-fedavg", "local", "centralized"):
+    baselines = ("fedavg", "fedprox", "fedadam", "fedyogi", "fedavgm", "fedmedian", "scaffold")
+    for name in (*baselines, "dp-fedavg", "local", "centralized"):
         assert configs[name]["model.gate"] == "none", name
     assert configs["umeda"]["privacy.mechanism"] == "spdp"
     for key in ("privacy.epsilon", "privacy.clip", "privacy.scope", "privacy.calibration"):

@@ -192,7 +192,7 @@ def restore_strategy_state(strategy: Strategy, state: Any | None) -> None:
     """Load what :func:`strategy_state` returned into a freshly built ``strategy``."""
     if state is None:
         name = type(getattr(strategy, "strategy", strategy)).__name__  # a wrapper's inner one
-        if name not in ("FedAvg", "FedProx"):
+        if name not in ("FedAvg", "FedProx", "FedMedian"):
             log(
                 WARNING,
                 "Resume: %s saved no server state; if it keeps any (momentum, control "

@@ -178,18 +178,21 @@ class MMFiConfig:
 class BaselineConfig:
     """Settings of the baseline strategies (run-config prefix ``baseline.``).
 
-    ``proximal-mu`` is FedProx's mu; ``server-lr`` and ``server-tau`` are FedAdam's
-    server learning rate eta and adaptivity tau.
+    ``proximal-mu`` is FedProx's mu; ``server-lr`` and ``server-tau`` are FedAdam's and
+    FedYogi's server learning rate eta and adaptivity tau; ``server-momentum`` is FedAvgM's
+    server momentum (its server learning rate is 1, Hsu et al. 2019).
     """
 
     proximal_mu: float = 0.01
     server_lr: float = 0.01
     server_tau: float = 0.001
+    server_momentum: float = 0.9
 
     def __post_init__(self) -> None:
         _check(self.proximal_mu >= 0.0, "baseline.proximal-mu", "must be >= 0")
         _check(self.server_lr > 0.0, "baseline.server-lr", "must be > 0")
         _check(self.server_tau > 0.0, "baseline.server-tau", "must be > 0")
+        _check(0.0 <= self.server_momentum < 1.0, "baseline.server-momentum", "must be in [0, 1)")
 
 
 @dataclass(frozen=True)

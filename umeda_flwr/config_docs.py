@@ -26,8 +26,9 @@ KEY_HELP: dict[str, str] = {
     # Top-level keys.
     "num-server-rounds": "federated rounds",
     "strategy": (
-        "registry name (`umeda`, `fedavg`, `fedprox`, `fedadam`, `scaffold`, `local`, "
-        "`centralized`, `dp-fedavg`, `umeda-no-sglt`, `umeda-no-diffgno`, `umeda-no-spdp`) "
+        "registry name (`umeda`, `fedavg`, `fedprox`, `fedadam`, `fedyogi`, `fedavgm`, "
+        "`fedmedian`, `scaffold`, `local`, `centralized`, `dp-fedavg`, `umeda-no-sglt`, "
+        "`umeda-no-diffgno`, `umeda-no-spdp`) "
         "or `package.module:Name` (see [strategies.md](strategies.md))"
     ),
     "fraction-train": (
@@ -120,8 +121,9 @@ KEY_HELP: dict[str, str] = {
     ),
     # baseline.
     "baseline.proximal-mu": "FedProx's proximal term mu (`strategy='fedprox'`)",
-    "baseline.server-lr": "FedAdam's server learning rate eta (`strategy='fedadam'`)",
-    "baseline.server-tau": "FedAdam's adaptivity tau (`strategy='fedadam'`)",
+    "baseline.server-lr": "server learning rate eta of `fedadam` and `fedyogi`",
+    "baseline.server-tau": "adaptivity tau of `fedadam` and `fedyogi`",
+    "baseline.server-momentum": "FedAvgM's server momentum (`strategy='fedavgm'`, server lr 1)",
     # model.
     "model.d-model": "encoder width (divisible by `model.heads`)",
     "model.heads": "attention heads",
