@@ -124,6 +124,11 @@ def test_analyses_run_once_per_settings_and_are_kept_in_the_run_json(tmp_path):
     assert analyze_runs(only_a, out, echo=lines.append, analyzers={"membership": fake}) == []
     assert calls == [("a-1", 4)]
     assert any("a-seed0 skipped" in line and "no model.pt" in line for line in lines)
+    # `umeda experiment --methods b` analyzes only b's runs.
+    calls.clear()
+    changed = load_experiment(_folder(tmp_path / "4", {"membership": {"samples": 2}}))
+    analyze_runs(changed, out, methods=["b"], echo=lines.append, analyzers={"membership": fake})
+    assert [c[0] for c in calls] == ["b-0", "b-1"]
 
 
 def _rows(path):

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -81,19 +81,23 @@ def analyze_runs(
     experiment: Experiment,
     out: Path,
     *,
+    methods: Sequence[str] | None = None,
     echo: Echo = print,
     analyzers: Mapping[str, Analyzer] = ANALYZERS,
 ) -> list[str]:
     """Run each of the experiment's analyses on its runs in ``out/runs``; those that failed.
 
-    A run whose JSON already holds the analysis made with the same settings is left
-    alone; one whose run folder (``model.pt``) is gone is reported and skipped. An
-    analysis that fails on one run is reported (``"<analysis> of <run>"`` in the list
-    returned) and the others go on.
+    ``methods``: only these methods' runs (None: every method the analysis names). A run
+    whose JSON already holds the analysis made with the same settings is left alone; one
+    whose run folder (``model.pt``) is gone is reported and skipped. An analysis that fails
+    on one run is reported (``"<analysis> of <run>"`` in the list returned) and the others
+    go on.
     """
     failed = []
     for name, settings in experiment.analyses.items():
         for method in experiment.analyzed_methods(name):
+            if methods and method not in methods:
+                continue
             for path in _run_files(out, method):
                 record = json.loads(path.read_text())
                 stored = record.get("analyses", {}).get(name)

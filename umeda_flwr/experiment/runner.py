@@ -201,7 +201,7 @@ def run_experiment(
         if runner is not None:
             runner.close()
     if experiment.analyses:
-        failed += analyze_runs(experiment, out, echo=echo)
+        failed += analyze_runs(experiment, out, methods=[m.name for m in chosen], echo=echo)
     runs = load_runs(out, [m.name for m in experiment.methods])
     rows = summarize(experiment, runs)
     write_summary(out / "summary.csv", rows)
