@@ -1,7 +1,8 @@
-"""An experiment's analyses: the summary table, sweeps, communication and missing streams.
+"""An experiment's analyses: summary, sweeps, communication, missing streams, attacks.
 
 Reads the runs' ``results.json`` records (``DIR/runs/*.json``) and writes ``summary.csv``
-and the plots; nothing here runs Flower.
+and the plots; the attack and alignment tables come from the reports kept in those
+records (:mod:`umeda_flwr.experiment.probes`). Nothing here runs Flower.
 """
 
 from __future__ import annotations
