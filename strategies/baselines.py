@@ -22,7 +22,7 @@ action (:func:`routed`: ``train.scaffold``, ``train.local`` and ``evaluate.local
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from logging import INFO
 from typing import Any
 
@@ -65,7 +65,8 @@ class SameDtypes:
     cast, so none can drift into another dtype.
     """
 
-    current_arrays: ArrayRecord | None
+    # The model the round started from: an ArrayRecord in FedAvgM, numpy arrays in FedOpt.
+    current_arrays: Mapping[str, Any] | None
 
     def aggregate_train(
         self, server_round: int, replies: Iterable[Message]

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from umeda_flwr.config import UmedaConfig
-from umeda_flwr.experiment.spec import Experiment, ExperimentError
+from umeda_flwr.experiment.spec import Experiment, ExperimentError, run_files
 
 METRICS = ("mpjpe_mm", "top1", "loc_rmse_cm")
 SUMMARY_COLUMNS = [
@@ -41,13 +41,9 @@ def load_runs(out: Path, order: Iterable[str]) -> dict[str, list[dict[str, Any]]
     """Every stored run of ``out/runs``, by method (in ``order``), sorted by seed."""
     runs: dict[str, list[dict[str, Any]]] = {}
     for name in order:
-        found = []
-        for path in (out / "runs").glob(f"{name}-seed*.json"):
-            tail = path.stem[len(name) + len("-seed") :]
-            if tail.isdigit():
-                found.append((int(tail), json.loads(path.read_text())))
+        found = run_files(out, name)
         if found:
-            runs[name] = [r for _, r in sorted(found, key=lambda x: x[0])]
+            runs[name] = [json.loads(path.read_text()) for _, path in found]
     return runs
 
 

@@ -18,7 +18,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from umeda_flwr.experiment.spec import Experiment, run_id
+from umeda_flwr.experiment.spec import Experiment, run_files
 
 Echo = Callable[[str], None]
 Analyzer = Callable[[Path, Mapping[str, Any], Echo], dict[str, Any]]
@@ -98,7 +98,7 @@ def analyze_runs(
         for method in experiment.analyzed_methods(name):
             if methods and method not in methods:
                 continue
-            for path in _run_files(out, method):
+            for _, path in run_files(out, method):
                 record = json.loads(path.read_text())
                 stored = record.get("analyses", {}).get(name)
                 if stored is not None and stored.get("settings") == settings:
@@ -125,16 +125,6 @@ def analysis_of(record: Mapping[str, Any], name: str) -> dict[str, Any] | None:
     """The report of analysis ``name`` kept in a run record, or None."""
     stored = record.get("analyses", {}).get(name)
     return None if stored is None else stored["report"]
-
-
-def _run_files(out: Path, method: str) -> list[Path]:
-    """``out/runs/<method>-seed<k>.json`` by seed."""
-    found = []
-    for path in (out / "runs").glob(f"{method}-seed*.json"):
-        tail = path.stem[len(method) + len("-seed") :]
-        if tail.isdigit() and path.stem == run_id(method, int(tail)):
-            found.append((int(tail), path))
-    return [p for _, p in sorted(found)]
 
 
 __all__ = ["ANALYZERS", "analysis_of", "analyze_runs"]

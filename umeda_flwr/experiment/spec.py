@@ -197,6 +197,16 @@ def run_id(method: str, seed: int) -> str:
     return f"{method}-seed{seed}"
 
 
+def run_files(out: Path, method: str) -> list[tuple[int, Path]]:
+    """``(seed, out/runs/<method>-seed<k>.json)`` of every stored run of ``method``, by seed."""
+    found = []
+    for path in (out / "runs").glob(f"{method}-seed*.json"):
+        tail = path.stem[len(method) + len("-seed") :]
+        if tail.isdigit():
+            found.append((int(tail), path))
+    return sorted(found)
+
+
 def _flat(table: dict[str, Any], where: str) -> dict[str, Any]:
     """Flower's own flattening of a TOML table (``a.b = 1`` and ``[a] b = 1`` alike)."""
     try:
@@ -216,5 +226,6 @@ __all__ = [
     "load_experiment",
     "read_overrides",
     "resolve",
+    "run_files",
     "run_id",
 ]
