@@ -78,10 +78,13 @@ def twin_partition(partition_id: int, num_partitions: int, attack: AttackConfig)
 def flip_labels(
     data: TensorData, attack: AttackConfig, partition_id: int, num_partitions: int, classes: int
 ) -> TensorData:
-    """``data`` with action labels shifted by ``classes // 2`` on a ``label-flip`` client."""
+    """``data`` with action labels shifted by ``classes // 2`` on a ``label-flip`` client.
+
+    Unlabelled rows (negative labels) stay unlabelled.
+    """
     if attack.kind != "label-flip" or not attack.hostile(partition_id, num_partitions):
         return data
-    flipped = (data.action + classes // 2) % classes
+    flipped = torch.where(data.action >= 0, (data.action + classes // 2) % classes, data.action)
     return dataclasses.replace(data, action=flipped.to(torch.long))
 
 

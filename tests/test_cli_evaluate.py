@@ -142,6 +142,38 @@ def test_seed_and_samples_change_the_held_out_set(run):
     assert sorted(p["n"] for p in bigger["profiles"].values()) == [5, 5, 5, 5]
 
 
+def test_scenes_scores_the_model_in_rooms_it_never_trained_in(tmp_path):
+    # Prepare: a run whose 3 clients sit in E01 and E02 only (data.scenes).
+    config = {**TINY, "data.scenes": "E01,E02"}
+    cfg, model = _make_run(tmp_path / "two-rooms", config)
+    # Execute
+    result = _evaluate(tmp_path / "two-rooms", "--scenes", "E04", "--json")
+    text = _evaluate(tmp_path / "two-rooms", "--scenes", "E04")
+    # Assert: E04's people, scored as computed independently, the run's own references.
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["scenes"] == ["E04"] and report["run_scenes"] == ["E01", "E02"]
+    expected = _expected(cfg, model, **{"data.scenes": "E04"})
+    assert report["overall"] == pytest.approx(expected["overall"], rel=1e-5)
+    for profile, entry in report["profiles"].items():
+        assert entry == pytest.approx(expected["profiles"][profile], rel=1e-5)
+    # No client saw E04, so its per-scene mean is the global mean.
+    overall = report["overall"]
+    assert overall["scene_mean_predictor_mpjpe_mm"] == overall["mean_predictor_mpjpe_mm"]
+    own = json.loads(_evaluate(tmp_path / "two-rooms", "--json").stdout)
+    assert own["scenes"] == ["E01", "E02"]
+    assert own["overall"]["mpjpe_mm"] != overall["mpjpe_mm"]
+    assert "in E04 (unseen by the run: E04)" in text.stdout.splitlines()[0]
+
+
+def test_scenes_that_name_no_room_are_refused(run):
+    folder, _, _ = run
+    for bad in ("E09", "E01,E01", ""):
+        result = _evaluate(folder, "--scenes", bad)
+        assert result.exit_code == 2, (bad, result.output)
+        assert "'--scenes'" in result.output and "data.scenes" in result.output
+
+
 def test_text_output_is_a_table_per_profile_and_overall(run):
     folder, _, _ = run
     result = _evaluate(folder, "--seed", "5")
@@ -234,3 +266,6 @@ def test_mmfi_runs_score_their_validation_split(tmp_path):
     # With the random split the seed draws the subjects that train: another one is refused.
     refused = _evaluate(folder, "--seed", "1")
     assert refused.exit_code == 2 and "mmfi.split='random'" in refused.output
+    # The simulator's rooms mean nothing to an MM-Fi run.
+    rooms = _evaluate(folder, "--scenes", "E04")
+    assert rooms.exit_code == 2 and "this run read 'mmfi' data" in rooms.output

@@ -1,4 +1,4 @@
-"""Experiments that attack or analyze their runs: [membership], [invert], [alignment]."""
+"""Experiments that attack or analyze their runs: membership, invert, alignment, transfer."""
 
 import csv
 import json
@@ -8,6 +8,7 @@ import tomli_w
 
 from tests.test_cli_evaluate import TINY, _make_run
 from tests.test_experiment import ROOT, _record
+from umeda_flwr.commands.evaluate import evaluate_run
 from umeda_flwr.experiment import ExperimentError, app_defaults, load_experiment, resolve
 from umeda_flwr.experiment.analysis import (
     load_runs,
@@ -40,6 +41,7 @@ def test_analysis_tables_are_read_and_checked(tmp_path):
         ({"membership": {"sample": 8}}, "unknown keys ['sample']"),
         ({"alignment": {"methods": ["c"]}}, "methods ['c'] have no method file"),
         ({"invert": {"mechanisms": ["none"]}}, "[invert] needs clients"),
+        ({"transfer": {"seed": 1}}, "[transfer] needs scenes"),
         ({"membership": 3}, "[membership] must be a table"),
     ]
     for i, (settings, message) in enumerate(bad):
@@ -213,6 +215,7 @@ def test_the_real_attacks_on_a_tiny_run_through_the_experiment(tmp_path):
             "restarts": 1,
         },
         "alignment": {"samples": 4},
+        "transfer": {"scenes": "E04", "seed": 3},
     }
     experiment = load_experiment(_folder(tmp_path, settings, methods=("a",)))
     assert set(ANALYZERS) == set(settings)
@@ -231,5 +234,17 @@ def test_the_real_attacks_on_a_tiny_run_through_the_experiment(tmp_path):
         "inversion.csv",
         "alignment.csv",
         "alignment.png",
+        "transfer.csv",
     ]
     assert {r["mechanism"] for r in _rows(out / "inversion.csv")} == {"none", "spdp"}
+    # Transfer: the run's rooms and E04 on seed 3, each as `umeda evaluate` scores it.
+    transfer = analysis_of(stored, "transfer")
+    source = evaluate_run(folder, seed=3)
+    target = evaluate_run(folder, seed=3, scenes="E04")
+    assert transfer["source"]["overall"] == source["overall"]
+    assert transfer["target"]["profiles"] == target["profiles"]
+    rows = _rows(out / "transfer.csv")
+    assert [r["profile"] for r in rows] == ["overall", "A-lidar", "A-wifi", "B", "C"]
+    assert rows[0]["source_scenes"] == "E01 E02 E03 E04" and rows[0]["target_scenes"] == "E04"
+    gap = target["overall"]["mpjpe_mm"] - source["overall"]["mpjpe_mm"]
+    assert float(rows[0]["gap_mpjpe_mm"]) == pytest.approx(gap, rel=1e-5)

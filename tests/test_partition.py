@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from umeda_flwr import config
 from umeda_flwr.config import DataConfig
 from umeda_flwr.data.motion import ACTIONS
 from umeda_flwr.data.partition import (
@@ -126,3 +127,14 @@ def test_sensing_data_rejects_inconsistent_masks():
         )
     with pytest.raises(ValueError, match="has no mask"):
         SensingData(inputs={"lidar": points}, masks={}, present=present, **labels)
+
+
+def test_data_scenes_places_the_clients_and_the_global_set_in_those_rooms_only():
+    cfg = DataConfig(scenes="E02,E04", samples_per_client=16, global_test_samples=16)
+    scenes = [client_profile(pid, 12, cfg).scene for pid in range(12)]
+    assert scenes == ["E02"] * 3 + ["E04"] * 3 + ["E02"] * 3 + ["E04"] * 3
+    groups = load_global_test(cfg, seed=0)
+    assert [name for name, _ in groups] == [f"{s}/{p}" for s in ("E02", "E04") for p in PROFILES]
+    assert {int(s) for _, d in groups for s in d.scene} == {1, 3}
+    # The default is every room, in order, as before the key existed.
+    assert DataConfig().scene_list == SCENE_NAMES == config.SIM_SCENES

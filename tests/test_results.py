@@ -9,7 +9,7 @@ import pytest
 import tomllib
 import torch
 
-from umeda_flwr.results import CSV_COLUMNS, RunRecorder, create_run_dir, plot_curves
+from umeda_flwr.results import CSV_COLUMNS, RunRecorder, create_run_dir, jsonable, plot_curves
 
 
 def test_run_dirs_never_overwrite(tmp_path):
@@ -125,3 +125,9 @@ def test_round_records_carry_the_servers_memory_and_the_run_folders_size(tmp_pat
     block = np.ones(50_000_000 // 8)  # 50 MB, touched
     assert process_rss_mb() > before + 40 or sys.platform != "linux"
     del block
+
+
+def test_jsonable_turns_every_non_finite_number_into_null():
+    value = {1: np.float32("nan"), "t": torch.tensor(float("inf")), "n": [np.int64(3), -np.inf]}
+    assert jsonable(value) == {"1": None, "t": None, "n": [3, None]}
+    assert json.dumps(jsonable({"x": (1.5, float("nan"))})) == '{"x": [1.5, null]}'

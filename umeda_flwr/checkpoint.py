@@ -26,7 +26,6 @@ from logging import INFO, WARNING
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from flwr.app import ArrayRecord, MetricRecord
 from flwr.common import log
@@ -34,6 +33,7 @@ from flwr.serverapp.strategy import Strategy
 
 from umeda_flwr.config import CHECKPOINT_FILE, ConfigError, UmedaConfig
 from umeda_flwr.messages import PRIOR_RELEASES
+from umeda_flwr.results import jsonable
 
 SCHEMA = 1
 # The folder of a run folder that keeps the models of earlier rounds (snapshot-every).
@@ -69,7 +69,7 @@ def save_checkpoint(run_dir: Path, checkpoint: Checkpoint) -> Path:
         "arrays": checkpoint.arrays,
         "strategy_state": checkpoint.strategy_state,
         # JSON keeps the results loadable with weights_only=True (no pickled objects).
-        "rounds": json.dumps(_jsonable(checkpoint.rounds)),
+        "rounds": json.dumps(jsonable(checkpoint.rounds)),
         "releases": json.dumps(checkpoint.releases),
         "config": json.dumps(checkpoint.config),
         "elapsed_s": float(checkpoint.elapsed_s),
@@ -275,18 +275,6 @@ def log_resume(checkpoint: Checkpoint, cfg: UmedaConfig, run_dir: Path) -> None:
             "(releases of replies the server never received are not in them)",
             checkpoint.releases,
         )
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    if hasattr(obj, "item"):
-        return obj.item()
-    return obj
 
 
 __all__ = [

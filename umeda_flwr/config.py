@@ -23,6 +23,8 @@ from typing import Any
 
 # The choices of the keys below; the modules that implement them import them from here.
 CLIENT_TYPES = ("A", "B", "C")
+# The simulator's rooms (umeda_flwr.data.sensors.scene.SCENE_NAMES).
+SIM_SCENES = ("E01", "E02", "E03", "E04")
 #: SGLT's spectral gate (nn/attention.py) and the attention kinds it is compared with.
 GATE_MODES: tuple[str, ...] = ("soft", "hard", "rank", "none")
 ATTENTION_KINDS: tuple[str, ...] = ("sglt", "lat", "softmax")
@@ -69,7 +71,7 @@ NORM_ACTIONS = ("drop", "clip")
 CHECKPOINT_FILE = "checkpoint.pt"
 # The final global model a run folder keeps (umeda_flwr/results.py writes it).
 MODEL_FILE = "model.pt"
-DATASETS = ("synthetic", "mmfi")
+DATASETS = ("synthetic", "mmfi", "reli11d")
 MMFI_PROTOCOLS = ("protocol1", "protocol2", "protocol3")
 MMFI_SPLITS = ("random", "cross-subject", "cross-scene", "manual")
 MMFI_CLIENTS = ("subject", "scene-sensor")
@@ -99,6 +101,7 @@ class DataConfig:
     dirichlet_alpha: float = 1.0
     client_types: str = "A,B,C"
     global_test_samples: int = 768
+    scenes: str = ",".join(SIM_SCENES)
 
     def __post_init__(self) -> None:
         _check(self.samples_per_client >= 8, "data.samples-per-client", "must be >= 8")
@@ -110,11 +113,37 @@ class DataConfig:
             "data.client-types",
             f"must be a comma-separated list of {CLIENT_TYPES}, got {self.client_types!r}",
         )
+        names = self.scene_list
+        _check(
+            bool(names) and all(n in SIM_SCENES for n in names) and len(set(names)) == len(names),
+            "data.scenes",
+            f"must be a comma-separated list of distinct rooms of {SIM_SCENES}, got "
+            f"{self.scenes!r}",
+        )
 
     @property
     def types(self) -> tuple[str, ...]:
         """Client types cycled over partition ids, e.g. ``("A", "B", "C")``."""
         return tuple(t.strip() for t in self.client_types.split(",") if t.strip())
+
+    @property
+    def scene_list(self) -> tuple[str, ...]:
+        """The simulator's rooms the clients and the global held-out set sit in, in order."""
+        return tuple(n.strip() for n in self.scenes.split(",") if n.strip())
+
+
+@dataclass(frozen=True)
+class Reli11dConfig:
+    """How a folder of RELI11D pickles is read (prefix ``reli11d.``).
+
+    ``frame-stride`` keeps every k-th frame of each 16-frame clip (neighbouring LiDAR
+    frames are nearly identical).
+    """
+
+    frame_stride: int = 1
+
+    def __post_init__(self) -> None:
+        _check(self.frame_stride >= 1, "reli11d.frame-stride", "must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -503,6 +532,7 @@ class UmedaConfig:
     run_name: str = ""
     dataset: str = "synthetic"
     mmfi_root: str = ""
+    reli11d_root: str = ""
     resume: str = ""
     init_from: str = ""
     snapshot_every: int = 0
@@ -510,6 +540,7 @@ class UmedaConfig:
     client_threads: int = 0
     data: DataConfig = field(default_factory=DataConfig)
     mmfi: MMFiConfig = field(default_factory=MMFiConfig)
+    reli11d: Reli11dConfig = field(default_factory=Reli11dConfig)
     baseline: BaselineConfig = field(default_factory=BaselineConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     aggregation: AggregationConfig = field(default_factory=AggregationConfig)
@@ -564,6 +595,13 @@ class UmedaConfig:
             or (bool(self.mmfi_root.strip()) and Path(self.mmfi_root).expanduser().is_dir()),
             "mmfi-root",
             f"dataset = 'mmfi' needs mmfi-root to be an existing folder, got {self.mmfi_root!r}",
+        )
+        _check(
+            self.dataset != "reli11d"
+            or (bool(self.reli11d_root.strip()) and Path(self.reli11d_root).expanduser().is_dir()),
+            "reli11d-root",
+            "dataset = 'reli11d' needs reli11d-root to be an existing folder of RELI11D "
+            f"pickles, got {self.reli11d_root!r}",
         )
         _check(
             self.diffusion.rank <= self.model.d_model,

@@ -64,9 +64,11 @@ KEY_HELP: dict[str, str] = {
     "output-dir": "results folder",
     "run-name": "name of the run folder; empty = date-time-strategy",
     "dataset": (
-        "`synthetic` (the embedded simulator) or `mmfi` (see [mmfi.md](mmfi.md) for its keys)"
+        "`synthetic` (the embedded simulator), `mmfi` (see [mmfi.md](mmfi.md) for its keys) "
+        "or `reli11d` (RELI11D's pickles, see [reli11d.md](reli11d.md))"
     ),
     "mmfi-root": "root of the MM-Fi tree (the folder with `E01`..)",
+    "reli11d-root": "folder of RELI11D pickles (`test*.pkl` test, every other `*.pkl` trains)",
     "resume": (
         "run folder (holding a `checkpoint.pt`) to continue, see [reliability.md](reliability.md)"
     ),
@@ -92,9 +94,16 @@ KEY_HELP: dict[str, str] = {
     "data.dirichlet-alpha": "action skew (smaller = more non-IID)",
     "data.client-types": "types cycled over partition ids, of `A`, `B`, `C`",
     "data.global-test-samples": (
-        "server-side held-out set (unseen subjects, all scenes and sensor profiles; 48 per "
-        "scene and profile)"
+        "server-side held-out set (unseen subjects, every scene of `data.scenes` and every "
+        "sensor profile; 48 per scene and profile by default)"
     ),
+    "data.scenes": (
+        "simulator rooms the clients (cycled over consecutive groups) and the held-out set "
+        "sit in, of `E01`..`E04`; train on some, score an unseen one with `umeda evaluate "
+        "--scenes`"
+    ),
+    # reli11d.
+    "reli11d.frame-stride": "keep every k-th frame of each 16-frame RELI11D clip",
     # mmfi.
     "mmfi.protocol": (
         "`protocol1` (14 daily actions), `protocol2` (13 rehabilitation), `protocol3` (all "

@@ -46,10 +46,17 @@ def pa_mpjpe_mm(pred: np.ndarray, true: np.ndarray) -> float:
 
 
 def top1_percent(logits: np.ndarray, labels: np.ndarray) -> float:
-    """Share of samples whose arg-max class is the label, in %."""
+    """Share of labelled samples whose arg-max class is the label, in %.
+
+    A negative label means the sample has none (RELI11D); with no labelled sample the
+    result is nan.
+    """
     if logits.ndim != 2 or logits.shape[0] != labels.shape[0]:
         raise ValueError(f"logits {logits.shape} do not match labels {labels.shape}")
-    return float((logits.argmax(axis=1) == labels).mean() * 100.0)
+    labelled = labels >= 0
+    if not labelled.any():
+        return float("nan")
+    return float((logits.argmax(axis=1)[labelled] == labels[labelled]).mean() * 100.0)
 
 
 def loc_rmse_cm(pred: np.ndarray, true: np.ndarray) -> float:

@@ -87,7 +87,7 @@ class RunRecorder:
 
     def _write(self) -> None:
         results = {"config": self.config, "final": self.final, "rounds": self.rounds}
-        _atomic_write(self.run_dir / "results.json", json.dumps(_jsonable(results), indent=2))
+        _atomic_write(self.run_dir / "results.json", json.dumps(jsonable(results), indent=2))
         tmp = self.run_dir / "metrics.csv.tmp"
         columns = csv_columns(self.rounds)
         with open(tmp, "w", newline="") as f:
@@ -192,15 +192,16 @@ def _finite(value: Any) -> bool:
     return isinstance(value, (int, float)) and math.isfinite(value)
 
 
-def _jsonable(obj: Any) -> Any:
+def jsonable(obj: Any) -> Any:
+    """``obj`` with numpy/torch scalars as Python numbers and nan/inf as None (JSON null)."""
     if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
-    if hasattr(obj, "item"):  # numpy / torch scalars
-        return obj.item()
+    if hasattr(obj, "item"):  # numpy / torch scalars (a float32 nan is None too)
+        return jsonable(obj.item())
     return obj
 
 

@@ -86,7 +86,14 @@ def task_loss(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) 
         miss = ((out.wifi_location - location) ** 2).sum(-1)
         location_loss = location_loss + (miss * out.wifi_rows).sum() / len(location)
     relative_loss = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
-    action_loss = F.cross_entropy(out.action_logits, action, label_smoothing=ACTION_LABEL_SMOOTHING)
+    if bool((action >= 0).all()):
+        action_loss = F.cross_entropy(
+            out.action_logits, action, label_smoothing=ACTION_LABEL_SMOOTHING
+        )
+    else:  # rows without a label (RELI11D) teach the action head nothing
+        action_loss = _action_losses(out.action_logits, action).sum() / (action >= 0).sum().clamp(
+            min=1
+        )
     return (
         location_loss
         + RELATIVE_POSE_WEIGHT * relative_loss.sum(-1).mean()
@@ -105,14 +112,21 @@ def sample_losses(out: ModelOutput, pose: Tensor, location: Tensor, action: Tens
             out.wifi_rows
         )
     relative = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
-    action_loss = F.cross_entropy(
-        out.action_logits, action, label_smoothing=ACTION_LABEL_SMOOTHING, reduction="none"
-    )
+    action_loss = _action_losses(out.action_logits, action)
     return (
         location_loss
         + RELATIVE_POSE_WEIGHT * relative.sum(-1).mean(-1)
         + ACTION_LOSS_WEIGHT * action_loss
     )
+
+
+def _action_losses(logits: Tensor, action: Tensor) -> Tensor:
+    """Each row's smoothed cross-entropy, 0 where the row has no label (action < 0)."""
+    labelled = action >= 0
+    losses = F.cross_entropy(
+        logits, action.clamp(min=0), label_smoothing=ACTION_LABEL_SMOOTHING, reduction="none"
+    )
+    return torch.where(labelled, losses, torch.zeros_like(losses))
 
 
 def _root_relative(pose: Tensor, location: Tensor) -> Tensor:

@@ -1,8 +1,10 @@
-"""``umeda data``: export the simulator's data as an MM-Fi tree, inspect an MM-Fi tree.
+"""``umeda data``: export the simulator's data as MM-Fi or RELI11D, inspect either.
 
-``umeda data export-mmfi OUT`` writes simulated people in MM-Fi's released layout (so the
-``dataset = "mmfi"`` path runs end to end without the download); ``umeda data inspect
-ROOT`` reads every frame of a tree and reports what it holds and every flaw it found.
+``umeda data export-mmfi OUT`` writes simulated people in MM-Fi's released layout and
+``umeda data export-reli11d OUT`` as RELI11D's pickles (so the ``dataset = "mmfi"`` and
+``"reli11d"`` paths run end to end without the download); ``umeda data inspect ROOT``
+recognises which of the two ROOT holds, reads all of it and reports what it holds and
+every flaw it found.
 """
 
 from __future__ import annotations
@@ -16,13 +18,13 @@ from typing import Annotated, TypeVar
 import click
 import typer
 
-from umeda_flwr.data import mmfi
+from umeda_flwr.data import mmfi, reli11d
 from umeda_flwr.data.types import MODALITIES
 
 T = TypeVar("T")
 
 data_app = typer.Typer(
-    help="MM-Fi data: export the simulator's data in MM-Fi's layout, inspect a tree.",
+    help="MM-Fi and RELI11D data: export the simulator's data in their formats, inspect them.",
     no_args_is_help=True,
 )
 
@@ -34,6 +36,12 @@ def _progress(label: str) -> Callable[[Iterable[T]], Iterable[T]]:
             yield from bar
 
     return wrap
+
+
+def _refuse_a_full_folder(out: Path) -> None:
+    if out.exists() and any(out.iterdir()):
+        typer.echo(f"error: {out} exists and is not empty; choose a new folder", err=True)
+        raise typer.Exit(1)
 
 
 @data_app.command("export-mmfi")
@@ -64,9 +72,7 @@ def export_mmfi(
         raise typer.BadParameter(f"must be >= 0, got {seed}", param_hint="'--seed'")
     if frames < 1:
         raise typer.BadParameter(f"must be >= 1, got {frames}", param_hint="'--frames'")
-    if out.exists() and any(out.iterdir()):
-        typer.echo(f"error: {out} exists and is not empty; choose a new folder", err=True)
-        raise typer.Exit(1)
+    _refuse_a_full_folder(out)
     try:
         plan = mmfi.export_plan(scenes, subjects_per_scene, actions)
     except ValueError as err:
@@ -95,14 +101,61 @@ def export_mmfi(
         )
 
 
+@data_app.command("export-reli11d")
+def export_reli11d(
+    out: Annotated[Path, typer.Argument(help="Folder to write the RELI11D pickles into.")],
+    train_subjects: Annotated[
+        int, typer.Option(min=1, help="People in train.pkl (each a run of clips).")
+    ] = 4,
+    test_subjects: Annotated[
+        int, typer.Option(min=1, help="People in the test files, one test_sNN.pkl each.")
+    ] = 2,
+    clips: Annotated[
+        int, typer.Option(min=1, help=f"Clips of {reli11d.CLIP_FRAMES} frames per person.")
+    ] = 8,
+    scene: Annotated[str, typer.Option(help="The simulator's room the people are in.")] = "E01",
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the simulation.")] = 0,
+) -> None:
+    """Simulate people as RELI11D pickles: 512-point LiDAR clips and SMPL's 24 joints."""
+    from umeda_flwr.config import SIM_SCENES
+
+    if scene not in SIM_SCENES:
+        raise typer.BadParameter(
+            f"must be one of {', '.join(SIM_SCENES)}, got {scene!r}", param_hint="'--scene'"
+        )
+    _refuse_a_full_folder(out)
+    written = reli11d.export_simulation(
+        out,
+        train_subjects=train_subjects,
+        test_subjects=test_subjects,
+        clips=clips,
+        scene=scene,
+        seed=seed,
+        progress=_progress(f"simulating {train_subjects + test_subjects} people"),
+    )
+    typer.echo(
+        f"wrote {', '.join(p.name for p in written)} to {out}: {clips} clips x "
+        f"{reli11d.CLIP_FRAMES} frames per person, {train_subjects} training and "
+        f"{test_subjects} test people, scene {scene}"
+    )
+
+
 @data_app.command("inspect")
 def inspect(
-    root: Annotated[Path, typer.Argument(help="Root of an MM-Fi tree (the folder with E01..).")],
+    root: Annotated[
+        Path,
+        typer.Argument(
+            help="Root of an MM-Fi tree (the folder with E01..) or a folder of RELI11D pickles."
+        ),
+    ],
     as_json: Annotated[
         bool, typer.Option("--json", help="Print one JSON object instead of text.")
     ] = False,
 ) -> None:
-    """Read every frame; print scenes, subjects, actions, modalities, counts and problems."""
+    """Read every frame; print what the data holds, its counts and its problems."""
+    if root.is_dir() and any(root.glob("*.pkl")):
+        _inspect_reli11d(root, as_json)
+        return
     try:
         summary = mmfi.inspect_tree(root, progress=_progress("reading sequences"))
     except mmfi.NotMMFiTreeError as err:
@@ -126,4 +179,31 @@ def inspect(
         f"problems     {len(summary['problems'])}",
         *(f"  {p}" for p in summary["problems"]),
     ]
+    typer.echo("\n".join(lines))
+
+
+def _inspect_reli11d(root: Path, as_json: bool) -> None:
+    try:
+        summary = reli11d.inspect_folder(root, progress=_progress("reading pickles"))
+    except reli11d.NotReli11dError as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(1) from None
+    if as_json:
+        typer.echo(json.dumps({"format": "reli11d", **summary}))
+        return
+    lines = [
+        f"RELI11D pickles  {summary['root']}",
+        f"clips            {summary['clips']}",
+        f"frames           {summary['train_frames']} train, {summary['test_frames']} test",
+        "files",
+    ]
+    for f in summary["files"]:
+        lines.append(
+            f"  {f['file']}  {f['split']}: {f['clips']} clips x {f['frames_per_clip']} frames, "
+            f"{f['points_per_frame']} points a frame ({100 * f['padded_point_share']:.1f} % "
+            f"padding), up axis {f['up_axis']}"
+            + (f"; unknown keys {', '.join(f['unknown_keys'])}" if f["unknown_keys"] else "")
+        )
+    lines.append(f"problems         {len(summary['problems'])}")
+    lines += [f"  {p}" for p in summary["problems"]]
     typer.echo("\n".join(lines))

@@ -139,15 +139,29 @@ def state_mismatch(expected: Mapping[str, Any], state: Any) -> str:
     return "; ".join(problems)
 
 
-def held_out_config(cfg: Any, *, seed: int | None, samples: int | None) -> Any:
-    """The run's config with the held-out set's seed and size replaced where given.
+def held_out_config(
+    cfg: Any, *, seed: int | None, samples: int | None, scenes: str | None = None
+) -> Any:
+    """The run's config with the held-out set's seed, size and rooms replaced where given.
 
     On MM-Fi with ``mmfi.split='random'`` the seed also draws which subjects train, so a
     seed other than the run's is refused (it would score subjects the run trained on).
+    ``scenes`` (the simulator's ``data.scenes``) scores the model in other rooms than the
+    ones it trained in: zero-shot transfer.
     """
-    from umeda_flwr.config import UmedaConfig
+    from umeda_flwr.config import ConfigError, UmedaConfig
 
     flat = cfg.to_run_config()
+    if scenes is not None:
+        if cfg.dataset != "synthetic":
+            raise OptionError(
+                "--scenes", f"picks the simulator's rooms; this run read {cfg.dataset!r} data"
+            )
+        flat["data.scenes"] = scenes
+        try:
+            UmedaConfig.from_run_config(flat)
+        except ConfigError as err:
+            raise OptionError("--scenes", str(err)) from None
     if seed is not None and seed != cfg.seed:
         if cfg.dataset == "mmfi" and cfg.mmfi.split == "random":
             raise OptionError(
@@ -167,17 +181,21 @@ def evaluate_run(
     *,
     seed: int | None = None,
     samples: int | None = None,
+    scenes: str | None = None,
     echo: Callable[[str], None] = lambda _: None,
 ) -> dict[str, Any]:
     """Scores of the run's model per profile and overall, with both references.
 
-    ``echo`` gets progress lines (data generation). The result is what ``--json`` prints.
+    ``scenes`` replaces the held-out set's rooms (see :func:`held_out_config`); the
+    references stay those of the run's own training labels, so in a room no client saw the
+    per-scene mean is the global mean. ``echo`` gets progress lines (data generation). The
+    result is what ``--json`` prints.
     """
     from umeda_flwr.data.federation import load_global, training_labels
     from umeda_flwr.training import predict, to_tensors
 
     run = load_run(folder)
-    cfg = held_out_config(run.cfg, seed=seed, samples=samples)
+    cfg = held_out_config(run.cfg, seed=seed, samples=samples, scenes=scenes)
     start = time.perf_counter()
     size = cfg.data.global_test_samples
     echo(
@@ -204,6 +222,11 @@ def evaluate_run(
         "round": run.final_round,
         "seed": cfg.seed,
         "run_seed": run.cfg.seed,
+        **(
+            {"scenes": list(cfg.data.scene_list), "run_scenes": list(run.cfg.data.scene_list)}
+            if cfg.dataset == "synthetic"
+            else {}
+        ),
         "samples": len(held.labels),
         "num_partitions": run.num_partitions,
         **report,
@@ -247,6 +270,12 @@ def format_report(report: Mapping[str, Any]) -> str:
         else "newly generated held-out samples"
     )
     same = report["seed"] == report["run_seed"]
+    scenes = report.get("scenes")
+    if scenes is not None and scenes != report.get("run_scenes"):
+        unseen = [s for s in scenes if s not in report.get("run_scenes", [])]
+        source += f" in {', '.join(scenes)}" + (
+            f" (unseen by the run: {', '.join(unseen)})" if unseen else ""
+        )
     rows = [*report["profiles"].items(), ("overall", report["overall"])]
     names = ["profile", *(name for name, _ in rows)]
     blocks = []  # per group: its title and its lines (header, then one per row)
@@ -299,6 +328,13 @@ def evaluate(
             "at most the validation frames there are.",
         ),
     ] = None,
+    scenes: Annotated[
+        str | None,
+        typer.Option(
+            help="Simulator only: the held-out set's rooms (data.scenes), e.g. E04 for a run "
+            "trained on E01,E02,E03 (zero-shot transfer); default the run's.",
+        ),
+    ] = None,
     as_json: Annotated[
         bool, typer.Option("--json", help="Print one JSON object instead of the table.")
     ] = False,
@@ -309,7 +345,11 @@ def evaluate(
     """
     try:
         report = evaluate_run(
-            run_folder, seed=seed, samples=samples, echo=lambda s: typer.echo(s, err=True)
+            run_folder,
+            seed=seed,
+            samples=samples,
+            scenes=scenes,
+            echo=lambda s: typer.echo(s, err=True),
         )
     except RunFolderError as err:
         raise typer.BadParameter(str(err), param_hint="'RUN_FOLDER'") from None
@@ -318,4 +358,6 @@ def evaluate(
     except (OSError, ValueError) as err:
         typer.echo(f"Error: cannot score {run_folder}: {err}", err=True)
         raise typer.Exit(1) from None
-    typer.echo(json.dumps(report) if as_json else format_report(report))
+    from umeda_flwr.results import jsonable
+
+    typer.echo(json.dumps(jsonable(report)) if as_json else format_report(report))

@@ -1,7 +1,7 @@
-"""Which data a run federates: the embedded simulator or an MM-Fi tree.
+"""Which data a run federates: the embedded simulator, an MM-Fi tree or RELI11D pickles.
 
 The Flower layer asks this module, never a dataset module directly, so the ClientApp and
-the ServerApp run unchanged on ``dataset = "synthetic"`` and ``dataset = "mmfi"``.
+the ServerApp run unchanged on ``dataset = "synthetic"``, ``"mmfi"`` and ``"reli11d"``.
 """
 
 from __future__ import annotations
@@ -21,6 +21,9 @@ def num_actions(cfg: UmedaConfig) -> int:
         from umeda_flwr.data import mmfi
 
         return mmfi.num_actions(cfg.mmfi)
+    if cfg.dataset == "reli11d":
+        # No action labels (every frame is reli11d.UNLABELLED): the smallest head there is.
+        return 2
     return len(ACTIONS)
 
 
@@ -36,6 +39,10 @@ def load_client(
         from umeda_flwr.data import mmfi
 
         return mmfi.load_client_data(partition_id, num_partitions, cfg)
+    if cfg.dataset == "reli11d":
+        from umeda_flwr.data import reli11d
+
+        return reli11d.load_client_data(partition_id, num_partitions, cfg)
     return load_client_data(
         partition_id, num_partitions, cfg.data, seed=cfg.seed, render=not labels_only
     )
@@ -60,4 +67,8 @@ def load_global(cfg: UmedaConfig) -> list[tuple[str, SensingData]]:
         from umeda_flwr.data import mmfi
 
         return mmfi.load_global_test(cfg)
+    if cfg.dataset == "reli11d":
+        from umeda_flwr.data import reli11d
+
+        return reli11d.load_global_test(cfg)
     return load_global_test(cfg.data, seed=cfg.seed)

@@ -5,13 +5,15 @@ Heterogeneity follows the paper's setup (Sec. Experimental Setup):
 - client types cycle over partition ids: **A** coarse/sparse (Wi-Fi CSI only, or a
   64-point LiDAR, alternating), **B** dense (512-point LiDAR + mmWave), **C** mixed
   (Wi-Fi + 256-point LiDAR + mmWave, each stream missing on 30 % of the samples);
-- domain shift: consecutive groups of clients sit in different scenes E01..E04;
+- domain shift: consecutive groups of clients sit in different scenes, cycling over
+  ``data.scenes`` (all four rooms E01..E04 by default);
 - label skew: actions are split over clients by a Dirichlet(alpha) partition
   (``flwr_datasets``' :class:`DirichletPartitioner`) of a shared label pool.
 
 A client's data is a pure function of ``(seed, partition_id, num_partitions, config)``.
 The global held-out set (server-side evaluation) has subjects no client has, every
-scene, every sensor profile and uniformly drawn actions.
+scene of ``data.scenes``, every sensor profile and uniformly drawn actions; a run trained
+on some rooms is scored on an unseen one by ``umeda evaluate --scenes``.
 """
 
 from __future__ import annotations
@@ -23,7 +25,6 @@ import numpy as np
 
 from umeda_flwr.config import DataConfig
 from umeda_flwr.data.motion import ACTIONS
-from umeda_flwr.data.sensors import SCENE_NAMES
 from umeda_flwr.data.synthetic import SensorSpec, simulate
 from umeda_flwr.data.types import SensingData
 
@@ -82,7 +83,7 @@ def client_profile(partition_id: int, num_partitions: int, cfg: DataConfig) -> C
         partition_id=partition_id,
         client_type=client_type,
         profile=profile,
-        scene=SCENE_NAMES[group % len(SCENE_NAMES)],
+        scene=cfg.scene_list[group % len(cfg.scene_list)],
         subjects=tuple(SUBJECTS_PER_CLIENT * partition_id + i for i in range(SUBJECTS_PER_CLIENT)),
     )
 
@@ -162,7 +163,7 @@ def load_client_data(
 def load_global_test(cfg: DataConfig, *, seed: int) -> list[tuple[str, SensingData]]:
     """The server's held-out set: one group per (scene, sensor profile), unseen subjects."""
     rng = np.random.default_rng([seed, _GLOBAL_STREAM])
-    groups = [(scene, name) for scene in SCENE_NAMES for name in PROFILES]
+    groups = [(scene, name) for scene in cfg.scene_list for name in PROFILES]
     sizes = np.full(len(groups), cfg.global_test_samples // len(groups))
     sizes[: cfg.global_test_samples % len(groups)] += 1
     out = []

@@ -182,6 +182,8 @@ def write_analyses(
         written.append(write_inversion(runs, out / "inversion.csv"))
     if "alignment" in experiment.analyses:
         written += write_alignment(runs, out)
+    if "transfer" in experiment.analyses:
+        written.append(write_transfer(runs, out / "transfer.csv"))
     return written
 
 
@@ -408,6 +410,61 @@ def write_membership(runs: Mapping[str, list[dict[str, Any]]], path: Path) -> Pa
     return _write_csv(path, fields, rows)
 
 
+def write_transfer(runs: Mapping[str, list[dict[str, Any]]], path: Path) -> Path:
+    """``transfer.csv``: each run scored in its own rooms (source) and in unseen ones (target).
+
+    One row per run and profile (``overall`` first): MPJPE, loc RMSE and top-1 on both
+    sets, the gap (target minus source) and the target's mean predictor (in a room no
+    client saw, the per-scene mean falls back to it).
+    """
+    rows = []
+    for method, record, report in _analyzed(runs, "transfer"):
+        source, target = report["source"], report["target"]
+        names = ["overall", *sorted(target["profiles"])]
+        for profile in names:
+            src = source["overall"] if profile == "overall" else source["profiles"].get(profile)
+            tgt = target["overall"] if profile == "overall" else target["profiles"][profile]
+            if src is None:
+                continue
+            rows.append(
+                {
+                    "method": method,
+                    "seed": record["config"]["seed"],
+                    "source_scenes": " ".join(source["scenes"]),
+                    "target_scenes": " ".join(target["scenes"]),
+                    "profile": profile,
+                    "source_mpjpe_mm": src["mpjpe_mm"],
+                    "target_mpjpe_mm": tgt["mpjpe_mm"],
+                    "gap_mpjpe_mm": tgt["mpjpe_mm"] - src["mpjpe_mm"],
+                    "source_loc_rmse_cm": src["loc_rmse_cm"],
+                    "target_loc_rmse_cm": tgt["loc_rmse_cm"],
+                    "source_top1": src["top1"],
+                    "target_top1": tgt["top1"],
+                    "source_mean_predictor_mpjpe_mm": src["mean_predictor_mpjpe_mm"],
+                    "target_mean_predictor_mpjpe_mm": tgt["mean_predictor_mpjpe_mm"],
+                    "target_mean_predictor_loc_rmse_cm": tgt["mean_predictor_loc_rmse_cm"],
+                }
+            )
+    fields = [
+        "method",
+        "seed",
+        "source_scenes",
+        "target_scenes",
+        "profile",
+        "source_mpjpe_mm",
+        "target_mpjpe_mm",
+        "gap_mpjpe_mm",
+        "source_loc_rmse_cm",
+        "target_loc_rmse_cm",
+        "source_top1",
+        "target_top1",
+        "source_mean_predictor_mpjpe_mm",
+        "target_mean_predictor_mpjpe_mm",
+        "target_mean_predictor_loc_rmse_cm",
+    ]
+    return _write_csv(path, fields, rows)
+
+
 def write_inversion(runs: Mapping[str, list[dict[str, Any]]], path: Path) -> Path:
     """``inversion.csv``: per run, mechanism and stream, the attack against its trivial guesses.
 
@@ -525,5 +582,6 @@ __all__ = [
     "write_analyses",
     "write_inversion",
     "write_membership",
+    "write_transfer",
     "write_summary",
 ]

@@ -1,9 +1,10 @@
-"""Attacks and analyses of an experiment's finished runs: membership, inversion, alignment.
+"""Attacks and analyses of an experiment's finished runs: membership, inversion, transfer.
 
-An experiment whose ``_experiment.toml`` has a ``[membership]``, ``[invert]`` or
-``[alignment]`` table runs that command (``umeda attack membership``, ``umeda attack
-invert``, ``umeda analyze alignment``) on the run folder of every run of the table's
-``methods``, once the runs are done. Each report is kept in the run's JSON
+An experiment whose ``_experiment.toml`` has a ``[membership]``, ``[invert]``,
+``[alignment]`` or ``[transfer]`` table runs that command (``umeda attack membership``,
+``umeda attack invert``, ``umeda analyze alignment``, ``umeda evaluate`` in the run's own
+rooms and in ``scenes``) on the run folder of every run of the table's ``methods``, once
+the runs are done. Each report is kept in the run's JSON
 (``DIR/runs/<method>-seed<k>.json``, key ``analyses``) with the settings that made it, so
 a rerun of the experiment only computes what is missing or was made with other settings,
 and the tables can be rewritten (``--no-run``) on a machine that no longer has the run
@@ -70,10 +71,25 @@ def _alignment(folder: Path, settings: Mapping[str, Any], echo: Echo) -> dict[st
     return {k: v for k, v in report.items() if k not in ("files", "run")}
 
 
+def _transfer(folder: Path, settings: Mapping[str, Any], echo: Echo) -> dict[str, Any]:
+    """``umeda evaluate`` in the run's rooms (source) and in ``scenes`` (target), same seed."""
+    from umeda_flwr.commands.evaluate import evaluate_run
+
+    kwargs = {"seed": settings.get("seed"), "samples": settings.get("samples")}
+    kept = ("overall", "profiles", "scenes", "seed", "samples")
+    source = evaluate_run(folder, **kwargs)
+    target = evaluate_run(folder, scenes=str(settings["scenes"]), **kwargs)
+    return {
+        "source": {k: source[k] for k in kept},
+        "target": {k: target[k] for k in kept},
+    }
+
+
 ANALYZERS: dict[str, Analyzer] = {
     "membership": _membership,
     "invert": _invert,
     "alignment": _alignment,
+    "transfer": _transfer,
 }
 
 

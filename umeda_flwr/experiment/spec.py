@@ -39,6 +39,7 @@ ANALYSIS_KEYS = {
         "surrogate",
     },
     "alignment": {"methods", "samples"},
+    "transfer": {"methods", "scenes", "seed", "samples"},
 }
 # Keys that name where a run writes, not what it computes (ignored when reusing a run).
 LOCATION_KEYS = ("output-dir", "run-name")
@@ -167,6 +168,10 @@ def _analyses(
             )
         if name == "invert" and not table.get("clients"):
             raise ExperimentError(f"{where}: [invert] needs clients = [partition IDs]")
+        if name == "transfer" and not table.get("scenes"):
+            raise ExperimentError(
+                f'{where}: [transfer] needs scenes = "E04" (the rooms to score the runs in)'
+            )
         analyses[name] = dict(table)
     return analyses
 
