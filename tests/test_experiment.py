@@ -25,6 +25,7 @@ from umeda_flwr.experiment import (
     summarize,
     total_bytes,
 )
+from umeda_flwr.experiment.analysis import paired_difference, paired_rows, write_paired
 from umeda_flwr.training import TensorData, drop_modalities
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -416,3 +417,83 @@ def test_comm_csv_has_rounds_and_megabytes_to_the_target(tmp_path):
     assert rows[0]["rounds_to_target"] == "2" and rows[0]["mb_to_target"] == "3"
     assert rows[1]["rounds_to_target"] == "" and rows[1]["mb_to_target"] == ""
     assert rows[0]["rounds_run"] == "3" and rows[0]["mb_per_round"] == "1.5"
+
+
+# --------------------------------------------------------------------------- paired statistics
+
+T_975_2 = 4.302652729911275  # Student's t, 97.5 % quantile, 2 degrees of freedom (tables)
+
+
+def test_paired_difference_is_a_t_interval_and_its_verdict_follows_the_rule():
+    lower = paired_difference([-10.0, -12.0, -11.0], better=-1)
+    half = T_975_2 * 1.0 / 3**0.5
+    assert lower["mean_diff"] == pytest.approx(-11.0)
+    assert (lower["ci_low"], lower["ci_high"]) == pytest.approx((-11 - half, -11 + half))
+    assert lower["verdict"] == "better" and lower["better_seeds"] == 3 and lower["n"] == 3
+    assert paired_difference([-10.0, -12.0, -11.0], better=1)["verdict"] == "worse"
+    assert paired_difference([5.0, -5.0, 1.0], better=-1)["verdict"] == "not resolved"
+    single = paired_difference([-3.0], better=-1)
+    assert single["verdict"] == "not resolved" and single["ci_low"] == ""
+
+
+def _scored(mpjpe, top1, rmse, seed):
+    record = _record(mpjpe, top1, rmse, seed=seed)
+    record["final"]["profiles"] = {
+        "B": {"mpjpe_mm": mpjpe / 2, "top1": top1 + 1, "loc_rmse_cm": rmse / 2},
+        "A-wifi": {"mpjpe_mm": mpjpe * 2, "top1": top1 - 1, "loc_rmse_cm": rmse * 2},
+    }
+    return record
+
+
+def test_paired_rows_pair_seeds_and_sweep_points_with_the_reference(tmp_path):
+    for name in ("umeda@0.5", "umeda@1", "fedavg@0.5", "fedavg@2"):
+        (tmp_path / f"{name}.toml").write_text('strategy = "fedavg"\n')
+    (tmp_path / "_experiment.toml").write_text('reference = "umeda"\n')
+    experiment = load_experiment(tmp_path)
+    assert experiment.reference_of("fedavg@0.5") == "umeda@0.5"
+    assert experiment.reference_of("fedavg@2") is None  # umeda has no point at 2
+    assert experiment.reference_of("umeda@0.5") is None
+    runs = {
+        "umeda@0.5": [_scored(100.0 + s, 50.0, 10.0, s) for s in (0, 1, 2)],
+        # Seed 3 has no partner and is left out.
+        "fedavg@0.5": [_scored(110.0 + 2 * s, 40.0, 10.0, s) for s in (0, 1, 3)],
+    }
+    rows = paired_rows(experiment, runs)
+    assert {(r["metric"], r["profile"]) for r in rows} == {
+        (m, p) for m in ("mpjpe_mm", "loc_rmse_cm", "top1") for p in ("overall", "B", "A-wifi")
+    }
+    overall = next(r for r in rows if (r["metric"], r["profile"]) == ("mpjpe_mm", "overall"))
+    assert overall["reference"] == "umeda@0.5" and overall["seeds"] == "0 1"
+    assert overall["diffs"] == "10 11" and overall["mean_diff"] == pytest.approx(10.5)
+    wifi = next(r for r in rows if (r["metric"], r["profile"]) == ("mpjpe_mm", "A-wifi"))
+    assert wifi["diffs"] == "20 22"
+    top1 = next(r for r in rows if (r["metric"], r["profile"]) == ("top1", "overall"))
+    assert top1["better_seeds"] == 0 and top1["mean_diff"] == pytest.approx(-10.0)
+    path = write_paired(experiment, runs, tmp_path / "paired.csv")
+    assert path.read_text().splitlines()[0].startswith("method,reference,metric,profile,seeds")
+    (tmp_path / "_experiment.toml").write_text('reference = "nobody"\n')
+    with pytest.raises(ExperimentError, match="reference 'nobody' is neither"):
+        load_experiment(tmp_path)
+
+
+def test_a_stored_run_that_predates_a_key_is_reused_at_that_keys_default(tmp_path):
+    from umeda_flwr.experiment.runner import find_reusable
+
+    experiment = load_experiment(_experiment_folder(tmp_path, {"a": {"lr": 0.002}}))
+    config = resolve(experiment, experiment.methods[0], 0, app_defaults(ROOT))
+    old = tmp_path / "results" / "old" / "runs"
+    old.mkdir(parents=True)
+    stored = {k: v for k, v in config.items() if k != "data.scenes"}  # made before the key
+    (old / "a-seed0.json").write_text(
+        json.dumps({"config": stored, "final": {"num_partitions": 12}})
+    )
+    out = tmp_path / "results" / "new"
+    assert find_reusable(out, config, 12) == old / "a-seed0.json"
+    assert find_reusable(out, {**config, "data.scenes": "E01,E02"}, 12) is None
+    assert find_reusable(out, config, 3) is None
+    # A stored key the code no longer knows matches nothing.
+    stored["gone-key"] = 1
+    (old / "a-seed0.json").write_text(
+        json.dumps({"config": stored, "final": {"num_partitions": 12}})
+    )
+    assert find_reusable(out, config, 12) is None

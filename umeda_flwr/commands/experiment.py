@@ -40,7 +40,8 @@ def experiment(
         bool,
         typer.Option(
             help="--no-run: start no run; only reuse runs, analyze the run folders present "
-            "([membership] / [invert] / [alignment] of _experiment.toml) and rewrite "
+            "(the membership, invert, alignment and transfer tables of _experiment.toml) "
+            "and rewrite "
             "summary.csv and plots."
         ),
     ] = True,

@@ -184,6 +184,8 @@ def write_analyses(
         written += write_alignment(runs, out)
     if "transfer" in experiment.analyses:
         written.append(write_transfer(runs, out / "transfer.csv"))
+    if experiment.reference is not None:
+        written.append(write_paired(experiment, runs, out / "paired.csv"))
     return written
 
 
@@ -410,6 +412,112 @@ def write_membership(runs: Mapping[str, list[dict[str, Any]]], path: Path) -> Pa
     return _write_csv(path, fields, rows)
 
 
+#: Which way is better for each paired metric: -1 lower (errors), +1 higher (top-1).
+PAIRED_METRICS = {"mpjpe_mm": -1, "loc_rmse_cm": -1, "top1": 1}
+#: The coverage of the paired interval.
+PAIRED_LEVEL = 0.95
+
+
+def paired_difference(differences: Sequence[float], better: int) -> dict[str, Any]:
+    """Mean, ``PAIRED_LEVEL`` t-interval and verdict of per-seed differences (method - ref).
+
+    The verdict is the rule of docs/results.md: ``better`` (or ``worse``) when the whole
+    interval lies on that side of 0, given the metric's direction ``better`` (-1: lower is
+    better); ``not resolved`` when it holds 0 or there is a single seed (no interval).
+    """
+    from scipy import stats
+
+    d = np.asarray(differences, dtype=np.float64)
+    n = len(d)
+    mean = float(d.mean())
+    out: dict[str, Any] = {"n": n, "mean_diff": mean, "ci_low": "", "ci_high": ""}
+    out["better_seeds"] = int((np.sign(d) == better).sum())
+    verdict = "not resolved"
+    if n >= 2:
+        half = float(stats.t.ppf(0.5 + PAIRED_LEVEL / 2, n - 1) * d.std(ddof=1) / np.sqrt(n))
+        out["ci_low"], out["ci_high"] = mean - half, mean + half
+        if mean - half > 0 or mean + half < 0:
+            verdict = "better" if np.sign(mean) == better else "worse"
+    out["verdict"] = verdict
+    return out
+
+
+def paired_rows(
+    experiment: Experiment, runs: Mapping[str, list[dict[str, Any]]]
+) -> list[dict[str, Any]]:
+    """Every method against the experiment's reference, seed by seed, per metric and profile.
+
+    Only seeds both have are paired. One row per (method, metric, profile); ``profile`` is
+    ``overall`` or a sensor profile of the global held-out set.
+    """
+    rows = []
+    for method, records in runs.items():
+        partner = experiment.reference_of(method)
+        if partner is None or partner not in runs:
+            continue
+        mine = {r["config"]["seed"]: r for r in records}
+        theirs = {r["config"]["seed"]: r for r in runs[partner]}
+        seeds = sorted(set(mine) & set(theirs))
+        if not seeds:
+            continue
+        profiles = ["overall"]
+        for record in (mine[seeds[0]], theirs[seeds[0]]):
+            if "profiles" not in record["final"] or is_local(record):
+                break
+        else:
+            profiles += list(mine[seeds[0]]["final"]["profiles"])
+        for metric, better in PAIRED_METRICS.items():
+            for profile in profiles:
+                ref = [_final_score(theirs[s], metric, profile) for s in seeds]
+                got = [_final_score(mine[s], metric, profile) for s in seeds]
+                diffs = [g - r for g, r in zip(got, ref, strict=True)]
+                rows.append(
+                    {
+                        "method": method,
+                        "reference": partner,
+                        "metric": metric,
+                        "profile": profile,
+                        "seeds": " ".join(str(s) for s in seeds),
+                        "reference_mean": float(np.mean(ref)),
+                        "method_mean": float(np.mean(got)),
+                        "diffs": " ".join(f"{d:.6g}" for d in diffs),
+                        **paired_difference(diffs, better),
+                    }
+                )
+    return rows
+
+
+def _final_score(record: Mapping[str, Any], metric: str, profile: str) -> float:
+    if profile == "overall":
+        return global_metrics(record)[metric]
+    return float(record["final"]["profiles"][profile][metric])
+
+
+PAIRED_FIELDS = [
+    "method",
+    "reference",
+    "metric",
+    "profile",
+    "seeds",
+    "n",
+    "reference_mean",
+    "method_mean",
+    "diffs",
+    "mean_diff",
+    "ci_low",
+    "ci_high",
+    "better_seeds",
+    "verdict",
+]
+
+
+def write_paired(
+    experiment: Experiment, runs: Mapping[str, list[dict[str, Any]]], path: Path
+) -> Path:
+    """``paired.csv``: :func:`paired_rows`, the differences to the reference per seed."""
+    return _write_csv(path, PAIRED_FIELDS, paired_rows(experiment, runs))
+
+
 def write_transfer(runs: Mapping[str, list[dict[str, Any]]], path: Path) -> Path:
     """``transfer.csv``: each run scored in its own rooms (source) and in unseen ones (target).
 
@@ -570,6 +678,9 @@ _RUN_FIELDS = [
 
 __all__ = [
     "METRICS",
+    "PAIRED_METRICS",
+    "paired_difference",
+    "paired_rows",
     "SUMMARY_COLUMNS",
     "global_metrics",
     "is_local",
@@ -582,6 +693,7 @@ __all__ = [
     "write_analyses",
     "write_inversion",
     "write_membership",
+    "write_paired",
     "write_transfer",
     "write_summary",
 ]

@@ -19,6 +19,7 @@ from typing import Any
 import pathspec
 import tomli_w
 
+from umeda_flwr.config import ConfigError, UmedaConfig
 from umeda_flwr.deploy.processes import free_port, stop_processes_mentioning
 from umeda_flwr.experiment.analysis import (
     global_metrics,
@@ -90,7 +91,12 @@ class FlowerRunner:
 
 
 def find_reusable(out: Path, config: Mapping[str, Any], supernodes: int) -> Path | None:
-    """A run JSON in a sibling experiment folder of ``out`` with exactly ``config``."""
+    """A run JSON in a sibling experiment folder of ``out`` with exactly ``config``.
+
+    A key that a stored run predates counts at its default (the behaviour of the code that
+    made the run, as long as a new key's default keeps the old behaviour); a stored config
+    that no longer parses (a key since removed) matches nothing.
+    """
     parent = out.resolve().parent
     if not parent.is_dir():
         return None
@@ -102,7 +108,13 @@ def find_reusable(out: Path, config: Mapping[str, Any], supernodes: int) -> Path
             stored, clients = record["config"], record["final"]["num_partitions"]
         except (OSError, ValueError, KeyError):
             continue
-        same = {k: v for k, v in stored.items() if k not in LOCATION_KEYS} == dict(config)
+        try:
+            full = UmedaConfig.from_run_config(stored).to_run_config()
+        except ConfigError:
+            continue
+        same = {k: v for k, v in full.items() if k not in LOCATION_KEYS} == {
+            k: v for k, v in config.items() if k not in LOCATION_KEYS
+        }
         if same and clients == supernodes:
             return path
     return None

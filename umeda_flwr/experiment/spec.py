@@ -20,7 +20,15 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 SETTINGS_FILE = "_experiment.toml"
-SETTINGS_KEYS = {"base", "supernodes", "seeds", "x-label", "target-loc-rmse-cm", "test-missing"}
+SETTINGS_KEYS = {
+    "base",
+    "supernodes",
+    "seeds",
+    "x-label",
+    "target-loc-rmse-cm",
+    "test-missing",
+    "reference",
+}
 # Tables of _experiment.toml that attack or analyze every finished run's model
 # (umeda_flwr/experiment/probes.py), with the keys each accepts. Every one takes
 # ``methods``: the methods whose runs it analyzes (default: all).
@@ -89,6 +97,26 @@ class Experiment:
     base: dict[str, Any] = field(default_factory=dict)
     # Analysis name (a key of ANALYSIS_KEYS) -> its settings table, in file order.
     analyses: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # The method (or sweep series) every other one is compared with, seed by seed.
+    reference: str | None = None
+
+    def reference_of(self, method: str) -> str | None:
+        """The run ``method`` is paired with: the reference, or its point at the same x.
+
+        In a sweep (``series@x`` methods) ``reference`` names a series and ``fedavg@0.5``
+        pairs with ``<reference>@0.5``; None for the reference itself, without a
+        reference, or where the reference has no such point.
+        """
+        if self.reference is None:
+            return None
+        names = {m.name for m in self.methods}
+        if self.reference in names:
+            partner = self.reference
+        elif "@" in method:
+            partner = f"{self.reference}@{method.split('@', 1)[1]}"
+        else:
+            return None
+        return partner if partner in names and partner != method else None
 
     def analyzed_methods(self, analysis: str) -> list[str]:
         """The methods whose runs ``analysis`` analyzes (its ``methods``, default all)."""
@@ -130,6 +158,13 @@ def load_experiment(folder: Path) -> Experiment:
     if not methods:
         raise ExperimentError(f"{folder} has no method files (*.toml)")
     analyses = _analyses(settings, folder / SETTINGS_FILE, {m.name for m in methods})
+    reference = settings.get("reference")
+    series = {m.name for m in methods} | {m.series for m in methods}
+    if reference is not None and reference not in series:
+        raise ExperimentError(
+            f"{folder / SETTINGS_FILE}: reference {reference!r} is neither a method nor a "
+            f"sweep series of {sorted(series)}"
+        )
     target = settings.get("target-loc-rmse-cm")
     return Experiment(
         name=folder.name,
@@ -142,6 +177,7 @@ def load_experiment(folder: Path) -> Experiment:
         test_missing=tuple(float(r) for r in settings.get("test-missing", ())),
         base=base,
         analyses=analyses,
+        reference=None if reference is None else str(reference),
     )
 
 
