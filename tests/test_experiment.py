@@ -432,6 +432,10 @@ def test_paired_difference_is_a_t_interval_and_its_verdict_follows_the_rule():
     assert lower["verdict"] == "better" and lower["better_seeds"] == 3 and lower["n"] == 3
     assert paired_difference([-10.0, -12.0, -11.0], better=1)["verdict"] == "worse"
     assert paired_difference([5.0, -5.0, 1.0], better=-1)["verdict"] == "not resolved"
+    # An interval inside the margin is no effect; one that crosses it is not resolved.
+    small = [0.1, -0.1, 0.05]
+    assert paired_difference(small, better=-1, margin=1.0)["verdict"] == "equivalent"
+    assert paired_difference(small, better=-1, margin=0.1)["verdict"] == "not resolved"
     single = paired_difference([-3.0], better=-1)
     assert single["verdict"] == "not resolved" and single["ci_low"] == ""
 

@@ -418,12 +418,19 @@ PAIRED_METRICS = {"mpjpe_mm": -1, "loc_rmse_cm": -1, "top1": 1}
 PAIRED_LEVEL = 0.95
 
 
-def paired_difference(differences: Sequence[float], better: int) -> dict[str, Any]:
+#: Differences inside this share of the reference's mean are no effect ("equivalent").
+EQUIVALENCE_MARGIN = 0.01
+
+
+def paired_difference(
+    differences: Sequence[float], better: int, *, margin: float = 0.0
+) -> dict[str, Any]:
     """Mean, ``PAIRED_LEVEL`` t-interval and verdict of per-seed differences (method - ref).
 
-    The verdict is the rule of docs/results.md: ``better`` (or ``worse``) when the whole
-    interval lies on that side of 0, given the metric's direction ``better`` (-1: lower is
-    better); ``not resolved`` when it holds 0 or there is a single seed (no interval).
+    The verdict is the rule of docs/results.md, given the metric's direction ``better``
+    (-1: lower is better): ``better`` (or ``worse``) when the whole interval lies on that
+    side of 0; ``equivalent`` when it lies inside ``[-margin, margin]`` (no effect at the
+    benchmark's resolution); ``not resolved`` otherwise, and always for a single seed.
     """
     from scipy import stats
 
@@ -435,9 +442,12 @@ def paired_difference(differences: Sequence[float], better: int) -> dict[str, An
     verdict = "not resolved"
     if n >= 2:
         half = float(stats.t.ppf(0.5 + PAIRED_LEVEL / 2, n - 1) * d.std(ddof=1) / np.sqrt(n))
-        out["ci_low"], out["ci_high"] = mean - half, mean + half
-        if mean - half > 0 or mean + half < 0:
+        low, high = mean - half, mean + half
+        out["ci_low"], out["ci_high"] = low, high
+        if low > 0 or high < 0:
             verdict = "better" if np.sign(mean) == better else "worse"
+        elif -margin <= low and high <= margin:
+            verdict = "equivalent"
     out["verdict"] = verdict
     return out
 
@@ -481,7 +491,9 @@ def paired_rows(
                         "reference_mean": float(np.mean(ref)),
                         "method_mean": float(np.mean(got)),
                         "diffs": " ".join(f"{d:.6g}" for d in diffs),
-                        **paired_difference(diffs, better),
+                        **paired_difference(
+                            diffs, better, margin=EQUIVALENCE_MARGIN * abs(float(np.mean(ref)))
+                        ),
                     }
                 )
     return rows
