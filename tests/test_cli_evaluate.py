@@ -269,3 +269,27 @@ def test_mmfi_runs_score_their_validation_split(tmp_path):
     # The simulator's rooms mean nothing to an MM-Fi run.
     rooms = _evaluate(folder, "--scenes", "E04")
     assert rooms.exit_code == 2 and "this run read 'mmfi' data" in rooms.output
+
+
+def test_reli11d_scores_a_simulator_model_on_reli11d_test_files(tmp_path, run):
+    from umeda_flwr.data import reli11d
+
+    folder, cfg, model = run
+    root = tmp_path / "reli11d"
+    reli11d.export_simulation(root, train_subjects=1, test_subjects=1, clips=2, seed=0)
+    result = _evaluate(folder, "--reli11d", str(root), "--json")
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert (report["dataset"], report["run_dataset"]) == ("reli11d", "synthetic")
+    assert report["samples"] == 16 and list(report["profiles"]) == [reli11d.PROFILE]
+    # The RELI11D frames scored by the run's model, with the run's own references.
+    expected = _expected(cfg, model, dataset="reli11d", **{"reli11d-root": str(root)})
+    assert report["overall"].pop("top1") is None  # no action label: nan, null in JSON
+    assert np.isnan(expected["overall"].pop("top1"))
+    assert report["overall"] == pytest.approx(expected["overall"], rel=1e-5)
+    text = _evaluate(folder, "--reli11d", str(root))
+    assert "frames of RELI11D test files (the run trained on synthetic data)" in text.stdout
+    refused = _evaluate(folder, "--reli11d", str(tmp_path / "nowhere"))
+    assert refused.exit_code == 2 and "reli11d-root" in refused.output
+    both = _evaluate(folder, "--reli11d", str(root), "--scenes", "E04")
+    assert both.exit_code == 2 and "drop --scenes" in both.output

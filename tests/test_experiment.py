@@ -436,6 +436,9 @@ def test_paired_difference_is_a_t_interval_and_its_verdict_follows_the_rule():
     small = [0.1, -0.1, 0.05]
     assert paired_difference(small, better=-1, margin=1.0)["verdict"] == "equivalent"
     assert paired_difference(small, better=-1, margin=0.1)["verdict"] == "not resolved"
+    # A real but negligible difference is no effect too.
+    assert paired_difference([0.1, 0.12, 0.11], better=-1, margin=1.0)["verdict"] == "equivalent"
+    assert paired_difference([0.1, 0.12, 0.11], better=-1)["verdict"] == "worse"
     single = paired_difference([-3.0], better=-1)
     assert single["verdict"] == "not resolved" and single["ci_low"] == ""
 

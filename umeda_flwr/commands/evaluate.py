@@ -4,8 +4,10 @@ The run folder's ``config.toml`` (the resolved run config), ``model.pt`` and
 ``results.json`` (for ``final.num_partitions`` and the last round) give the model; on the
 simulator the global held-out set is generated again with ``--seed`` and ``--samples``
 (the test subjects are drawn from the seed, so another seed gives people the run never
-saw), on MM-Fi it is the run's validation split. The model is scored per sensor profile and
-overall next to the two trivial references (the mean and the per-scene mean of the
+saw), on MM-Fi it is the run's validation split, on RELI11D its test files. ``--scenes``
+(other rooms of the simulator) and ``--reli11d`` (RELI11D's test files) score the model on
+data unlike what it trained on: zero-shot transfer. The model is scored per sensor profile
+and overall next to the two trivial references (the mean and the per-scene mean of the
 training labels of the run's own federation), see :mod:`umeda_flwr.evaluation`.
 """
 
@@ -140,18 +142,32 @@ def state_mismatch(expected: Mapping[str, Any], state: Any) -> str:
 
 
 def held_out_config(
-    cfg: Any, *, seed: int | None, samples: int | None, scenes: str | None = None
+    cfg: Any,
+    *,
+    seed: int | None,
+    samples: int | None,
+    scenes: str | None = None,
+    reli11d_root: str | None = None,
 ) -> Any:
     """The run's config with the held-out set's seed, size and rooms replaced where given.
 
     On MM-Fi with ``mmfi.split='random'`` the seed also draws which subjects train, so a
     seed other than the run's is refused (it would score subjects the run trained on).
     ``scenes`` (the simulator's ``data.scenes``) scores the model in other rooms than the
-    ones it trained in: zero-shot transfer.
+    ones it trained in, ``reli11d_root`` on the test files of a folder of RELI11D pickles:
+    zero-shot transfer.
     """
     from umeda_flwr.config import ConfigError, UmedaConfig
 
     flat = cfg.to_run_config()
+    if reli11d_root is not None:
+        if scenes is not None:
+            raise OptionError("--reli11d", "scores RELI11D's test files; drop --scenes")
+        flat["dataset"], flat["reli11d-root"] = "reli11d", reli11d_root
+        try:
+            UmedaConfig.from_run_config(flat)
+        except ConfigError as err:
+            raise OptionError("--reli11d", str(err)) from None
     if scenes is not None:
         if cfg.dataset != "synthetic":
             raise OptionError(
@@ -182,26 +198,29 @@ def evaluate_run(
     seed: int | None = None,
     samples: int | None = None,
     scenes: str | None = None,
+    reli11d_root: str | None = None,
     echo: Callable[[str], None] = lambda _: None,
 ) -> dict[str, Any]:
     """Scores of the run's model per profile and overall, with both references.
 
-    ``scenes`` replaces the held-out set's rooms (see :func:`held_out_config`); the
-    references stay those of the run's own training labels, so in a room no client saw the
-    per-scene mean is the global mean. ``echo`` gets progress lines (data generation). The
-    result is what ``--json`` prints.
+    ``scenes`` replaces the held-out set's rooms and ``reli11d_root`` the data itself (see
+    :func:`held_out_config`); the references stay those of the run's own training labels,
+    so in a room no client saw the per-scene mean is the global mean. ``echo`` gets
+    progress lines (data generation). The result is what ``--json`` prints.
     """
     from umeda_flwr.data.federation import load_global, training_labels
     from umeda_flwr.training import predict, to_tensors
 
     run = load_run(folder)
-    cfg = held_out_config(run.cfg, seed=seed, samples=samples, scenes=scenes)
+    cfg = held_out_config(
+        run.cfg, seed=seed, samples=samples, scenes=scenes, reli11d_root=reli11d_root
+    )
     start = time.perf_counter()
     size = cfg.data.global_test_samples
     echo(
-        f"reading up to {size} validation frames (seed {cfg.seed}) ..."
-        if cfg.dataset == "mmfi"
-        else f"generating {size} held-out samples (seed {cfg.seed}) ..."
+        f"generating {size} held-out samples (seed {cfg.seed}) ..."
+        if cfg.dataset == "synthetic"
+        else f"reading up to {size} {cfg.dataset} held-out frames (seed {cfg.seed}) ..."
     )
     groups = load_global(cfg)
     held = HeldOut.from_groups(groups)
@@ -219,6 +238,7 @@ def evaluate_run(
     return {
         "run": str(run.folder),
         "dataset": cfg.dataset,
+        "run_dataset": run.cfg.dataset,
         "round": run.final_round,
         "seed": cfg.seed,
         "run_seed": run.cfg.seed,
@@ -264,11 +284,12 @@ COLUMNS = (
 
 def format_report(report: Mapping[str, Any]) -> str:
     """The text table of :func:`evaluate_run`'s result: one row per profile, then overall."""
-    source = (
-        "validation frames of the run's split"
-        if report["dataset"] == "mmfi"
-        else "newly generated held-out samples"
-    )
+    source = {
+        "mmfi": "validation frames of the run's split",
+        "reli11d": "frames of RELI11D test files",
+    }.get(report["dataset"], "newly generated held-out samples")
+    if report["dataset"] != report.get("run_dataset", report["dataset"]):
+        source += f" (the run trained on {report['run_dataset']} data)"
     same = report["seed"] == report["run_seed"]
     scenes = report.get("scenes")
     if scenes is not None and scenes != report.get("run_scenes"):
@@ -335,6 +356,13 @@ def evaluate(
             "trained on E01,E02,E03 (zero-shot transfer); default the run's.",
         ),
     ] = None,
+    reli11d: Annotated[
+        Path | None,
+        typer.Option(
+            help="A folder of RELI11D pickles: score the model on its test files (test*.pkl) "
+            "instead, e.g. a simulator-trained model with no fine-tuning (zero-shot).",
+        ),
+    ] = None,
     as_json: Annotated[
         bool, typer.Option("--json", help="Print one JSON object instead of the table.")
     ] = False,
@@ -349,6 +377,7 @@ def evaluate(
             seed=seed,
             samples=samples,
             scenes=scenes,
+            reli11d_root=None if reli11d is None else str(reli11d),
             echo=lambda s: typer.echo(s, err=True),
         )
     except RunFolderError as err:

@@ -428,9 +428,10 @@ def paired_difference(
     """Mean, ``PAIRED_LEVEL`` t-interval and verdict of per-seed differences (method - ref).
 
     The verdict is the rule of docs/results.md, given the metric's direction ``better``
-    (-1: lower is better): ``better`` (or ``worse``) when the whole interval lies on that
-    side of 0; ``equivalent`` when it lies inside ``[-margin, margin]`` (no effect at the
-    benchmark's resolution); ``not resolved`` otherwise, and always for a single seed.
+    (-1: lower is better): ``equivalent`` when the whole interval lies inside ``[-margin,
+    margin]`` (no effect at the benchmark's resolution, whatever its sign); else ``better``
+    (or ``worse``) when it lies on that side of 0; ``not resolved`` otherwise, and always
+    for a single seed.
     """
     from scipy import stats
 
@@ -444,10 +445,10 @@ def paired_difference(
         half = float(stats.t.ppf(0.5 + PAIRED_LEVEL / 2, n - 1) * d.std(ddof=1) / np.sqrt(n))
         low, high = mean - half, mean + half
         out["ci_low"], out["ci_high"] = low, high
-        if low > 0 or high < 0:
-            verdict = "better" if np.sign(mean) == better else "worse"
-        elif -margin <= low and high <= margin:
+        if -margin <= low and high <= margin:
             verdict = "equivalent"
+        elif low > 0 or high < 0:
+            verdict = "better" if np.sign(mean) == better else "worse"
     out["verdict"] = verdict
     return out
 
