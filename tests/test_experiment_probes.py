@@ -248,3 +248,36 @@ def test_the_real_attacks_on_a_tiny_run_through_the_experiment(tmp_path):
     assert rows[0]["source_scenes"] == "E01 E02 E03 E04" and rows[0]["target_scenes"] == "E04"
     gap = target["overall"]["mpjpe_mm"] - source["overall"]["mpjpe_mm"]
     assert float(rows[0]["gap_mpjpe_mm"]) == pytest.approx(gap, rel=1e-5)
+
+
+def test_transfer_target_scores_are_paired_with_the_reference(tmp_path):
+    def run(seed, target_mpjpe):
+        record = _record(400.0, 20.0, 50.0, seed=seed)
+        record["final"]["profiles"]["B"] |= {"loc_rmse_cm": 40.0, "top1": 30.0}
+        entry = {"mpjpe_mm": target_mpjpe, "loc_rmse_cm": 60.0, "top1": 10.0}
+        entry |= {"mean_predictor_mpjpe_mm": 2400.0, "mean_predictor_loc_rmse_cm": 250.0}
+        target = {"overall": entry, "profiles": {"B": entry}, "scenes": ["E04"]}
+        source = {**target, "scenes": ["E01"]}
+        report = {"source": source, "target": target}
+        record["analyses"] = {"transfer": {"settings": {}, "report": report}}
+        return record
+
+    experiment = load_experiment(
+        _folder(tmp_path, {"reference": "a", "transfer": {"scenes": "E04"}})
+    )
+    runs = {
+        "a": [run(s, 500.0 + s) for s in (0, 1, 2)],
+        "b": [run(s, 520.0 + 2 * s) for s in (0, 1, 2)],
+    }
+    written = write_analyses(experiment, tmp_path, runs, [])
+    assert [p.name for p in written] == ["transfer.csv", "paired.csv", "transfer-paired.csv"]
+    rows = _rows(tmp_path / "transfer-paired.csv")
+    mpjpe = [r for r in rows if r["metric"] == "mpjpe_mm"]
+    assert [(r["method"], r["profile"], r["diffs"]) for r in mpjpe] == [
+        ("b", "overall", "20 21 22"),
+        ("b", "B", "20 21 22"),
+    ]
+    assert mpjpe[0]["verdict"] == "worse"
+    # The source-side table pairs the final scores, equal here: no effect.
+    source = _rows(tmp_path / "paired.csv")
+    assert {r["verdict"] for r in source if r["profile"] == "overall"} == {"equivalent"}

@@ -186,6 +186,12 @@ def write_analyses(
         written.append(write_transfer(runs, out / "transfer.csv"))
     if experiment.reference is not None:
         written.append(write_paired(experiment, runs, out / "paired.csv"))
+        if "transfer" in experiment.analyses:
+            written.append(
+                write_paired(
+                    experiment, runs, out / "transfer-paired.csv", scores=transfer_target_scores
+                )
+            )
     return written
 
 
@@ -453,34 +459,56 @@ def paired_difference(
     return out
 
 
+Scores = Callable[[Mapping[str, Any]], "Mapping[str, Mapping[str, float]] | None"]
+
+
+def final_scores(record: Mapping[str, Any]) -> dict[str, Mapping[str, float]]:
+    """A run's final scores on the global held-out set: ``overall`` and per profile."""
+    out: dict[str, Mapping[str, float]] = {"overall": global_metrics(record)}
+    if not is_local(record):
+        out.update(record["final"].get("profiles", {}))
+    return out
+
+
+def transfer_target_scores(record: Mapping[str, Any]) -> dict[str, Mapping[str, float]] | None:
+    """A run's scores in the [transfer] table's unseen rooms (None before the analysis)."""
+    from umeda_flwr.experiment.probes import analysis_of
+
+    report = analysis_of(record, "transfer")
+    if report is None:
+        return None
+    return {"overall": report["target"]["overall"], **report["target"]["profiles"]}
+
+
 def paired_rows(
-    experiment: Experiment, runs: Mapping[str, list[dict[str, Any]]]
+    experiment: Experiment,
+    runs: Mapping[str, list[dict[str, Any]]],
+    *,
+    scores: Scores = final_scores,
 ) -> list[dict[str, Any]]:
     """Every method against the experiment's reference, seed by seed, per metric and profile.
 
-    Only seeds both have are paired. One row per (method, metric, profile); ``profile`` is
-    ``overall`` or a sensor profile of the global held-out set.
+    ``scores`` gives a run's scores per profile (default its final ones on the global set;
+    None leaves the run out). Only seeds both have are paired. One row per (method,
+    metric, profile); ``profile`` is ``overall`` or a sensor profile both runs were scored on.
     """
     rows = []
     for method, records in runs.items():
         partner = experiment.reference_of(method)
         if partner is None or partner not in runs:
             continue
-        mine = {r["config"]["seed"]: r for r in records}
-        theirs = {r["config"]["seed"]: r for r in runs[partner]}
-        seeds = sorted(set(mine) & set(theirs))
+        mine = {r["config"]["seed"]: scores(r) for r in records}
+        theirs = {r["config"]["seed"]: scores(r) for r in runs[partner]}
+        seeds = sorted(s for s in set(mine) & set(theirs) if mine[s] and theirs[s])
         if not seeds:
             continue
-        profiles = ["overall"]
-        for record in (mine[seeds[0]], theirs[seeds[0]]):
-            if "profiles" not in record["final"] or is_local(record):
-                break
-        else:
-            profiles += list(mine[seeds[0]]["final"]["profiles"])
+        profiles = [
+            p for p in mine[seeds[0]] if all(p in t[s] for t in (mine, theirs) for s in seeds)
+        ]
         for metric, better in PAIRED_METRICS.items():
             for profile in profiles:
-                ref = [_final_score(theirs[s], metric, profile) for s in seeds]
-                got = [_final_score(mine[s], metric, profile) for s in seeds]
+                ref = [float(theirs[s][profile][metric]) for s in seeds]
+                got = [float(mine[s][profile][metric]) for s in seeds]
                 diffs = [g - r for g, r in zip(got, ref, strict=True)]
                 rows.append(
                     {
@@ -498,12 +526,6 @@ def paired_rows(
                     }
                 )
     return rows
-
-
-def _final_score(record: Mapping[str, Any], metric: str, profile: str) -> float:
-    if profile == "overall":
-        return global_metrics(record)[metric]
-    return float(record["final"]["profiles"][profile][metric])
 
 
 PAIRED_FIELDS = [
@@ -525,10 +547,14 @@ PAIRED_FIELDS = [
 
 
 def write_paired(
-    experiment: Experiment, runs: Mapping[str, list[dict[str, Any]]], path: Path
+    experiment: Experiment,
+    runs: Mapping[str, list[dict[str, Any]]],
+    path: Path,
+    *,
+    scores: Scores = final_scores,
 ) -> Path:
     """``paired.csv``: :func:`paired_rows`, the differences to the reference per seed."""
-    return _write_csv(path, PAIRED_FIELDS, paired_rows(experiment, runs))
+    return _write_csv(path, PAIRED_FIELDS, paired_rows(experiment, runs, scores=scores))
 
 
 def write_transfer(runs: Mapping[str, list[dict[str, Any]]], path: Path) -> Path:
@@ -692,8 +718,10 @@ _RUN_FIELDS = [
 __all__ = [
     "METRICS",
     "PAIRED_METRICS",
+    "final_scores",
     "paired_difference",
     "paired_rows",
+    "transfer_target_scores",
     "SUMMARY_COLUMNS",
     "global_metrics",
     "is_local",
