@@ -451,7 +451,7 @@ def export_simulation(
 
     people = {s: person(s) for s in (progress(subjects) if progress else subjects)}
     train = [people[s] for s in subjects if s <= train_subjects]
-    written = [write_clips(Path(out) / "train.pkl", _concat(train))]
+    written = [write_clips(Path(out) / "train.pkl", SensingData.concat(train))]
     for s in subjects:
         if s > train_subjects:
             written.append(write_clips(Path(out) / f"test_s{s:02d}.pkl", people[s]))
@@ -523,7 +523,7 @@ def load_client_data(partition_id: int, num_partitions: int, cfg: UmedaConfig) -
             rows = np.array([c for f, c in chunk if f == i], dtype=np.int64)
             frames = _frames(clips, rows, cfg.reli11d.frame_stride)
             datas.append(to_sensing(clips, frames, subject=i))
-        parts.append(_concat(datas) if datas else _empty())
+        parts.append(SensingData.concat(datas) if datas else _empty())
     profile = Reli11dClientProfile(
         partition_id=partition_id,
         client_type="RELI11D",
@@ -560,7 +560,7 @@ def load_global_test(cfg: UmedaConfig) -> list[tuple[str, SensingData]]:
         rows = np.array([pool[c][1] for c in chosen if pool[c][0] == k], dtype=np.int64)
         if len(rows):
             datas.append(to_sensing(_read(str(path)), rows, subject=len(train) + k))
-    return [(f"reli11d/{PROFILE}", _concat(datas))]
+    return [(f"reli11d/{PROFILE}", SensingData.concat(datas))]
 
 
 def _empty() -> SensingData:
@@ -573,19 +573,6 @@ def _empty() -> SensingData:
         location=np.zeros((0, 2), np.float32),
         scene=np.zeros(0, np.int64),
         subject=np.zeros(0, np.int64),
-    )
-
-
-def _concat(parts: Sequence[SensingData]) -> SensingData:
-    return SensingData(
-        inputs={"lidar": np.concatenate([p.inputs["lidar"] for p in parts])},
-        masks={"lidar": np.concatenate([p.masks["lidar"] for p in parts])},
-        present={"lidar": np.concatenate([p.present["lidar"] for p in parts])},
-        pose=np.concatenate([p.pose for p in parts]),
-        action=np.concatenate([p.action for p in parts]),
-        location=np.concatenate([p.location for p in parts]),
-        scene=np.concatenate([p.scene for p in parts]),
-        subject=np.concatenate([p.subject for p in parts]),
     )
 
 
