@@ -203,6 +203,7 @@ class FakeRunner:
 
     calls: list[str] = []
     configs: list[dict] = []
+    supernodes: list[int] = []
 
     def __init__(self, app):
         self.closed = False
@@ -216,6 +217,7 @@ class FakeRunner:
         config = tomllib.loads(Path(config_file).read_text())
         FakeRunner.calls.append(config["run-name"])
         FakeRunner.configs.append(config)
+        FakeRunner.supernodes.append(supernodes)
         log_file.write_text("ok\n")
         if config.get("lr") == 0.5:  # a method that crashes
             return 1
@@ -223,6 +225,7 @@ class FakeRunner:
         run_dir.mkdir(parents=True)
         record = _record(500.0 + config["seed"], 10.0, 60.0, strategy=config["strategy"])
         record["config"] = config
+        record["final"]["num_partitions"] = supernodes
         (run_dir / "results.json").write_text(json.dumps(record))
         return 0
 
@@ -237,6 +240,12 @@ def _experiment_folder(tmp_path, methods):
     for name, overrides in methods.items():
         (folder / f"{name}.toml").write_text(tomli_w.dumps(overrides))
     return folder
+
+
+def _run_fake(experiment, out, **options):
+    return run_experiment(
+        experiment, out, app=ROOT, runner_factory=FakeRunner, echo=lambda s: None, **options
+    )
 
 
 def test_run_loop_resumes_forces_and_reuses(tmp_path):
@@ -278,16 +287,65 @@ def test_run_loop_resumes_forces_and_reuses(tmp_path):
     # A sibling experiment with the same method config reuses the stored run.
     other = _experiment_folder(tmp_path / "x", {"a": {"strategy": "fedavg"}})
     FakeRunner.calls = []
-    run_experiment(
-        load_experiment(other),
-        tmp_path / "results" / "other",
-        app=ROOT,
-        seeds=1,
-        runner_factory=FakeRunner,
-        echo=lambda s: None,
-    )
+    _run_fake(load_experiment(other), tmp_path / "results" / "other", seeds=1)
     assert FakeRunner.calls == []
     assert (tmp_path / "results" / "other" / "runs" / "a-seed0.json").is_file()
+
+
+def test_a_method_file_sets_its_own_supernodes(tmp_path):
+    folder = _experiment_folder(
+        tmp_path, {"a": {"strategy": "fedavg"}, "b": {"strategy": "fedavg", "supernodes": 48}}
+    )
+    experiment = load_experiment(folder)
+    by_name = {m.name: m for m in experiment.methods}
+    assert "supernodes" not in by_name["b"].overrides  # not a run-config key
+    assert [experiment.supernodes_of(by_name[n]) for n in ("a", "b")] == [12, 48]
+    # Same run config, so the two are told apart by their clients only.
+    assert resolve(experiment, by_name["a"], 0, app_defaults(ROOT)) == resolve(
+        experiment, by_name["b"], 0, app_defaults(ROOT)
+    )
+    FakeRunner.calls, FakeRunner.supernodes = [], []
+    rows = _run_fake(experiment, tmp_path / "results" / "demo", seeds=1)
+    assert FakeRunner.calls == ["a-seed0", "b-seed0"] and FakeRunner.supernodes == [12, 48]
+    assert [r["clients"] for r in rows] == [12, 48]
+    # A sibling's method is reused only from a run with its own number of clients.
+    other = _experiment_folder(
+        tmp_path / "x",
+        {
+            "c": {"strategy": "fedavg", "supernodes": 48},
+            "d": {"strategy": "fedavg", "supernodes": 24},
+        },
+    )
+    FakeRunner.calls, FakeRunner.supernodes = [], []
+    _run_fake(load_experiment(other), tmp_path / "results" / "other", seeds=1)
+    assert FakeRunner.calls == ["d-seed0"] and FakeRunner.supernodes == [24]
+    reused = json.loads((tmp_path / "results" / "other" / "runs" / "c-seed0.json").read_text())
+    assert reused["final"]["num_partitions"] == 48
+
+
+@pytest.mark.parametrize("value", [0, -3, 2.5, "12", True])
+def test_a_bad_method_supernodes_names_the_file(tmp_path, value):
+    (tmp_path / "big.toml").write_text(tomli_w.dumps({"strategy": "fedavg", "supernodes": value}))
+    with pytest.raises(ExperimentError, match=r"big\.toml.*supernodes"):
+        load_experiment(tmp_path)
+
+
+def test_summary_reports_clients_replies_and_server_time_per_round(tmp_path):
+    (tmp_path / "a.toml").write_text('strategy = "fedavg"\n')
+    experiment = load_experiment(tmp_path)
+    runs = []
+    for replies, seconds in (((3, 1), (0.5, 0.1)), ((2, 2), (0.2, 0.4))):
+        record = _record(500.0, 10.0, 60.0)
+        record["final"]["num_partitions"] = 96
+        for entry, n, s in zip(record["rounds"][1:], replies, seconds, strict=True):
+            entry["aggregate_s"] = s
+            # Evaluate replies are not aggregated into the model: they do not count.
+            entry["clients"] = [{"phase": "train"}] * n + [{"phase": "evaluate"}] * 5
+        runs.append(record)
+    (row,) = summarize(experiment, {"a": runs})
+    assert row["clients"] == 96
+    assert row["trained_per_round_mean"] == pytest.approx(((3 + 1) / 2 + (2 + 2) / 2) / 2)
+    assert row["aggregate_s_mean"] == pytest.approx(((0.5 + 0.1) / 2 + (0.2 + 0.4) / 2) / 2)
 
 
 def test_a_relative_init_from_is_resolved_where_the_experiment_runs(tmp_path, monkeypatch):

@@ -2,7 +2,8 @@
 
 An experiment ``NAME`` is the folder ``conf/NAME/``. Every ``*.toml`` in it whose name
 does not start with ``_`` is one *method*: a flat run-config override file (keys as in
-``[tool.flwr.app.config]``, Flower-baselines style). ``conf/NAME/_experiment.toml`` holds
+``[tool.flwr.app.config]``, Flower-baselines style; a top-level ``supernodes = K`` there
+sets that method's number of clients). ``conf/NAME/_experiment.toml`` holds
 the experiment's own settings (all optional)::
 
     base = ["../bench.toml"]   # override files applied before each method's, in order

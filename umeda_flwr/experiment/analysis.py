@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,9 @@ SUMMARY_COLUMNS = [
     "privacy",
     "epsilon_spent",
     "bytes_total_mb_mean",
+    "clients",
+    "trained_per_round_mean",
+    "aggregate_s_mean",
     "wall_s_mean",
     "evaluated_on",
 ]
@@ -108,6 +112,10 @@ def summarize(
         spent = [r["rounds"][-1].get("epsilon") for r in records]
         row["epsilon_spent"] = "" if any(e is None for e in spent) else max(spent)
         row["bytes_total_mb_mean"] = _mean_std([total_bytes(r) / 1e6 for r in records])[0]
+        row["clients"] = int(records[0]["final"]["num_partitions"])
+        loads = [round_load(r) for r in records]
+        row["trained_per_round_mean"] = _mean_std([trained for trained, _ in loads])[0]
+        row["aggregate_s_mean"] = _mean_std([seconds for _, seconds in loads])[0]
         row["wall_s_mean"] = _mean_std([float(r["final"]["wall_s"]) for r in records])[0]
         row["evaluated_on"] = (
             "mean over clients of own model on global set"
@@ -116,6 +124,20 @@ def summarize(
         )
         rows.append(row)
     return rows
+
+
+def round_load(record: Mapping[str, Any]) -> tuple[float, float]:
+    """A run's mean train replies aggregated per round, and mean seconds aggregating them.
+
+    The seconds are the strategy's ``aggregate_train`` (Diff-GNO's fit, for UMEDA), the
+    server's own compute in a round; the replies are its score model's samples.
+    """
+    rounds = [r for r in record["rounds"] if r["round"] >= 1]
+    if not rounds:
+        return math.nan, math.nan
+    trained = [sum(c.get("phase") == "train" for c in r.get("clients", [])) for r in rounds]
+    seconds = [float(r.get("aggregate_s") or 0.0) for r in rounds]
+    return sum(trained) / len(rounds), sum(seconds) / len(rounds)
 
 
 def total_bytes(record: Mapping[str, Any], upto_round: int | None = None) -> int:

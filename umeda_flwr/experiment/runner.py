@@ -188,9 +188,8 @@ def run_experiment(
             if target.is_file() and not force:
                 echo(f"{prefix}: present, skipped (--force reruns it)")
                 continue
-            source = (
-                find_reusable(out, config, experiment.supernodes) if reuse and not force else None
-            )
+            clients = experiment.supernodes_of(method)
+            source = find_reusable(out, config, clients) if reuse and not force else None
             if source is not None:
                 shutil.copyfile(source, target)
                 echo(f"{prefix}: same config as {source}, reused")
@@ -200,9 +199,9 @@ def run_experiment(
                 continue
             if runner is None:
                 runner = runner_factory(app)
-            echo(f"{prefix}: running ({experiment.supernodes} clients) ...")
+            echo(f"{prefix}: running ({clients} clients) ...")
             try:
-                record = _run_one(runner, experiment, config, work, rid)
+                record = _run_one(runner, experiment, config, work, rid, clients)
             except ExperimentError as err:  # the other runs can still go on
                 echo(f"{prefix}: FAILED: {err}")
                 failed.append(f"run {rid}")
@@ -238,7 +237,12 @@ def _choose(experiment: Experiment, methods: Sequence[str] | None) -> list[Metho
 
 
 def _run_one(
-    runner: FlowerRunner, experiment: Experiment, config: dict[str, Any], work: Path, rid: str
+    runner: FlowerRunner,
+    experiment: Experiment,
+    config: dict[str, Any],
+    work: Path,
+    rid: str,
+    clients: int,
 ) -> dict[str, Any]:
     run_dir = work / rid
     if run_dir.exists():  # left by an interrupted run
@@ -252,7 +256,7 @@ def _run_one(
     config_file.write_text(tomli_w.dumps(full))
     log_file = work / f"{rid}.log"
     start = time.monotonic()
-    rc = runner.run(config_file, experiment.supernodes, log_file)
+    rc = runner.run(config_file, clients, log_file)
     wall = time.monotonic() - start
     results = run_dir / "results.json"
     if rc != 0 or not results.is_file():
@@ -264,7 +268,7 @@ def _run_one(
     record["experiment"] = {
         "name": experiment.name,
         "run": rid,
-        "command": " ".join(runner.command(config_file, experiment.supernodes)),
+        "command": " ".join(runner.command(config_file, clients)),
         "wall_s": wall,
         "run_dir": str(run_dir.resolve()),
     }

@@ -51,6 +51,9 @@ ANALYSIS_KEYS = {
 }
 # Keys that name where a run writes, not what it computes (ignored when reusing a run).
 LOCATION_KEYS = ("output-dir", "run-name")
+# Keys of a method file that are not run-config keys: the method's simulated clients
+# (overrides _experiment.toml's ``supernodes``; a client-scalability sweep needs one per point).
+METHOD_KEYS = ("supernodes",)
 
 
 class ExperimentError(ValueError):
@@ -63,6 +66,8 @@ class Method:
 
     name: str
     overrides: dict[str, Any]
+    # Simulated clients of this method's runs; None: the experiment's ``supernodes``.
+    supernodes: int | None = None
 
     @property
     def series(self) -> str:
@@ -118,6 +123,10 @@ class Experiment:
             return None
         return partner if partner in names and partner != method else None
 
+    def supernodes_of(self, method: Method) -> int:
+        """The number of simulated clients ``method`` runs with."""
+        return self.supernodes if method.supernodes is None else method.supernodes
+
     def analyzed_methods(self, analysis: str) -> list[str]:
         """The methods whose runs ``analysis`` analyzes (its ``methods``, default all)."""
         chosen = self.analyses[analysis].get("methods")
@@ -133,6 +142,17 @@ def read_overrides(path: Path) -> dict[str, Any]:
         raise ExperimentError(f"{path}: not valid TOML: {err}") from err
     except OSError as err:
         raise ExperimentError(f"cannot read {path}: {err.strerror}") from err
+
+
+def read_method(path: Path) -> Method:
+    """One method file: its run-config overrides and its own ``supernodes``, if set."""
+    overrides = read_overrides(path)
+    supernodes = overrides.pop("supernodes", None)
+    if supernodes is not None and (
+        isinstance(supernodes, bool) or not isinstance(supernodes, int) or supernodes < 1
+    ):
+        raise ExperimentError(f"{path}: supernodes must be an integer >= 1, got {supernodes!r}")
+    return Method(path.stem, overrides, supernodes)
 
 
 def load_experiment(folder: Path) -> Experiment:
@@ -151,9 +171,7 @@ def load_experiment(folder: Path) -> Experiment:
     for rel in [bases] if isinstance(bases, str) else bases:
         base.update(read_overrides((folder / rel).resolve()))
     methods = [
-        Method(path.stem, read_overrides(path))
-        for path in sorted(folder.glob("*.toml"))
-        if not path.name.startswith("_")
+        read_method(path) for path in sorted(folder.glob("*.toml")) if not path.name.startswith("_")
     ]
     if not methods:
         raise ExperimentError(f"{folder} has no method files (*.toml)")
@@ -259,12 +277,14 @@ def _flat(table: dict[str, Any], where: str) -> dict[str, Any]:
 __all__ = [
     "ANALYSIS_KEYS",
     "LOCATION_KEYS",
+    "METHOD_KEYS",
     "SETTINGS_FILE",
     "Experiment",
     "ExperimentError",
     "Method",
     "app_defaults",
     "load_experiment",
+    "read_method",
     "read_overrides",
     "resolve",
     "run_files",
