@@ -562,3 +562,86 @@ def test_a_stored_run_that_predates_a_key_is_reused_at_that_keys_default(tmp_pat
         json.dumps({"config": stored, "final": {"num_partitions": 12}})
     )
     assert find_reusable(out, config, 12) is None
+
+
+def test_missing_pairs_each_methods_loss_with_the_references(tmp_path, monkeypatch):
+    from umeda_flwr.experiment import analysis
+
+    folder = tmp_path / "conf"
+    folder.mkdir()
+    (folder / "_experiment.toml").write_text(
+        'seeds = 2\ntest-missing = [0.0, 0.5, 1.0]\nreference = "ref"\n'
+    )
+    (folder / "a.toml").write_text('strategy = "fedavg"\n')
+    (folder / "ref.toml").write_text('strategy = "fedprox"\n')
+    experiment = load_experiment(folder)
+    # MPJPE grows by `loss` per unit drop rate on B; A-lidar (one sensor) never changes.
+    loss = {("fedavg", 0): 30.0, ("fedavg", 1): 50.0, ("fedprox", 0): 40.0, ("fedprox", 1): 80.0}
+
+    def fake_scores(record, rates, *, seed):
+        grow = loss[(record["config"]["strategy"], seed)]
+        rows = []
+        for rate in rates:
+            b = {
+                "mpjpe_mm": 100 + grow * rate,
+                "pa_mpjpe_mm": 90.0,
+                "top1": 50 - 10 * rate,
+                "loc_rmse_cm": 6 + rate,
+            }
+            lidar = {"mpjpe_mm": 150.0, "pa_mpjpe_mm": 95.0, "top1": 40.0, "loc_rmse_cm": 7.0}
+            overall = {k: (b[k] + lidar[k]) / 2 for k in b}
+            for profile, values in (("overall", overall), ("B", b), ("A-lidar", lidar)):
+                rows.append({"rate": rate, "profile": profile, **values})
+        return rows
+
+    monkeypatch.setattr(analysis, "missing_modality_scores", fake_scores)
+    runs = {
+        name: [_record(1.0, 1.0, 1.0, strategy=strategy, seed=s) for s in (0, 1)]
+        for name, strategy in (("a", "fedavg"), ("ref", "fedprox"))
+    }
+    written = analysis.write_missing(experiment, runs, tmp_path, echo=lambda s: None)
+    assert [p.name for p in written] == ["missing.csv", "missing.png", "missing-paired.csv"]
+    with (tmp_path / "missing.csv").open() as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == 2 * 2 * 3 * 3  # methods x seeds x rates x (overall + 2 profiles)
+    with (tmp_path / "missing-paired.csv").open() as f:
+        paired = {(r["metric"], r["profile"]): r for r in csv.DictReader(f)}
+    assert {p for _, p in paired} == {"overall", "B"}  # A-lidar loses nothing to pair
+    b = paired[("mpjpe_mm", "B")]
+    # a loses 30 / 50 mm, the reference 40 / 80 mm: a loses 10 / 30 mm less.
+    assert [float(d) for d in b["diffs"].split()] == pytest.approx([-10.0, -30.0])
+    assert float(b["mean_diff"]) == pytest.approx(-20.0) and b["better_seeds"] == "2"
+    overall = paired[("mpjpe_mm", "overall")]
+    assert [float(d) for d in overall["diffs"].split()] == pytest.approx([-5.0, -15.0])
+    # The same loss of top-1 on both: no difference.
+    assert float(paired[("top1", "B")]["mean_diff"]) == pytest.approx(0.0)
+
+
+def test_missing_scores_start_at_the_servers_own_per_profile_scores(tmp_path):
+    from tests.support import TINY_RUN
+    from umeda_flwr.data.federation import load_global, num_actions
+    from umeda_flwr.evaluation import profile_of
+    from umeda_flwr.experiment.analysis import missing_modality_scores
+    from umeda_flwr.nn.model import build_model, feature_seed
+    from umeda_flwr.training import evaluate_groups, to_tensors
+
+    cfg = UmedaConfig.from_run_config({**TINY_RUN, "data.global-test-samples": 64})
+    model = build_model(cfg.model, num_actions=num_actions(cfg), seed=7)
+    torch.save(model.state_dict(), tmp_path / "model.pt")
+    record = {"config": cfg.to_run_config(), "final": {}, "experiment": {"run_dir": str(tmp_path)}}
+    rows = missing_modality_scores(record, [0.0, 1.0], seed=3)
+    table = {(r["rate"], r["profile"]): r for r in rows}
+    assert {p for _, p in table} == {"overall", "A-wifi", "A-lidar", "B", "C"}
+    # Rate 0 is the model as the server scores it, computed here the training module's way.
+    model.redraw_features(feature_seed(cfg.seed, cfg.model.feature_redraw, cfg.num_server_rounds))
+    groups = load_global(cfg)
+    expected = {"overall": evaluate_groups(model, [to_tensors(d) for _, d in groups])}
+    for profile in ("A-lidar", "B"):
+        mine = [to_tensors(d) for name, d in groups if profile_of(name) == profile]
+        expected[profile] = evaluate_groups(model, mine)
+    for profile, values in expected.items():
+        for metric in ("mpjpe_mm", "loc_rmse_cm", "top1"):
+            assert table[(0.0, profile)][metric] == pytest.approx(values[metric], rel=1e-5)
+    # One sensor: nothing to drop. Two (B: LiDAR + mmWave): every sample loses one.
+    assert table[(1.0, "A-lidar")]["mpjpe_mm"] == table[(0.0, "A-lidar")]["mpjpe_mm"]
+    assert table[(1.0, "B")]["mpjpe_mm"] != table[(0.0, "B")]["mpjpe_mm"]

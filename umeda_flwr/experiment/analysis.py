@@ -307,17 +307,20 @@ def write_comm(
 
 def missing_modality_scores(
     record: Mapping[str, Any], rates: Sequence[float], *, seed: int
-) -> list[dict[str, float]]:
+) -> list[dict[str, Any]]:
     """The run's final model on the global set with each stream dropped at each rate.
 
-    Needs the run folder's ``model.pt`` (``experiment.run_dir`` of the record). Drops are
-    drawn from a generator seeded with ``seed``, the same for every method.
+    One row per rate and profile (``overall`` first, then each sensor profile), with the
+    server's own metrics (:func:`umeda_flwr.evaluation.score`), so rate 0 is the run's final
+    score. Needs the run folder's ``model.pt`` (``experiment.run_dir`` of the record).
+    Drops are drawn from a generator seeded with ``seed``, the same for every method.
     """
     import torch
 
     from umeda_flwr.data.federation import load_global, num_actions
+    from umeda_flwr.evaluation import Estimates, HeldOut, score
     from umeda_flwr.nn.model import build_model, feature_seed
-    from umeda_flwr.training import drop_modalities, evaluate_groups, to_tensors
+    from umeda_flwr.training import drop_modalities, predict, to_tensors
 
     if is_local(record):
         raise ExperimentError("the local baseline has no single model to re-evaluate")
@@ -329,12 +332,17 @@ def missing_modality_scores(
     model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
     model.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
     model.redraw_features(feature_seed(cfg.seed, cfg.model.feature_redraw, cfg.num_server_rounds))
-    groups = [to_tensors(data) for _, data in load_global(cfg)]
+    named = load_global(cfg)
+    held = HeldOut.from_groups(named)
+    groups = [to_tensors(data) for _, data in named]
     out = []
     for rate in rates:
         gen = torch.Generator().manual_seed(seed)
         dropped = [drop_modalities(g, rate, generator=gen) for g in groups]
-        out.append({"rate": rate, **evaluate_groups(model, dropped)})
+        report = score(held, Estimates.join([predict(model, g) for g in dropped]))
+        for profile, values in [("overall", report["overall"]), *report["profiles"].items()]:
+            metrics = {k: v for k, v in values.items() if k != "n"}
+            out.append({"rate": rate, "profile": profile, **metrics})
     return out
 
 
@@ -352,20 +360,23 @@ def write_missing(
     import matplotlib.pyplot as plt
 
     rows = []
+    degradation: dict[int, dict[str, dict[str, float]] | None] = {}  # by id() of the run
     for name, records in runs.items():
-        for seed, record in enumerate(records):
+        for record in records:
+            seed = int(record["config"]["seed"])
             try:
                 scores = missing_modality_scores(record, experiment.test_missing, seed=seed)
             except ExperimentError as err:
                 echo(f"missing: {name} seed {seed} skipped: {err}")
                 continue
             rows += [{"method": name, "seed": seed, **s} for s in scores]
+            degradation[id(record)] = missing_degradation(scores)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, metric, label in zip(
         axes, ("mpjpe_mm", "loc_rmse_cm"), ("MPJPE (mm)", "loc RMSE (cm)"), strict=True
     ):
         for name in runs:
-            pts = [r for r in rows if r["method"] == name]
+            pts = [r for r in rows if r["method"] == name and r["profile"] == "overall"]
             rates = sorted({r["rate"] for r in pts})
             ax.plot(
                 rates,
@@ -378,8 +389,44 @@ def write_missing(
         ax.grid(alpha=0.3)
         ax.legend()
     png = _save_figure(fig, out / "missing.png")
-    fields = ["method", "seed", "rate", "mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm"]
-    return [_write_csv(out / "missing.csv", fields, rows), png]
+    fields = ["method", "seed", "rate", "profile", "mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm"]
+    written = [_write_csv(out / "missing.csv", fields, rows), png]
+    if experiment.reference is not None:
+        written.append(
+            write_paired(
+                experiment,
+                runs,
+                out / "missing-paired.csv",
+                scores=lambda record: degradation.get(id(record)),
+            )
+        )
+    return written
+
+
+def missing_degradation(
+    scores: Sequence[Mapping[str, Any]],
+) -> dict[str, dict[str, float]] | None:
+    """How much each metric of one run changes from no stream dropped to the highest rate.
+
+    ``scores`` are the run's rows of ``missing.csv`` (a ``rate``, a ``profile`` and the
+    metrics each). Returns ``{profile: {metric: score at the top rate - score at rate 0}}``
+    (``overall`` and each profile whose samples lose a stream; a single-sensor profile
+    never does), the scores :func:`paired_rows` pairs in ``missing-paired.csv``: a method
+    that loses less than the reference is ``better`` there. None without a rate-0 row and
+    a higher one.
+    """
+    table: dict[str, dict[float, Mapping[str, Any]]] = {}
+    for row in scores:
+        table.setdefault(str(row.get("profile", "overall")), {})[float(row["rate"])] = row
+    out = {}
+    for profile, by_rate in table.items():
+        top = max(by_rate)
+        if 0.0 not in by_rate or top == 0.0:
+            continue
+        change = {m: float(by_rate[top][m]) - float(by_rate[0.0][m]) for m in PAIRED_METRICS}
+        if profile == "overall" or any(change.values()):
+            out[profile] = change
+    return out or None
 
 
 def _analyzed(
