@@ -320,12 +320,18 @@ class LocalStrategy(FedAvg):
 class CentralizedStrategy(FedAvg):
     """The oracle: one model trained on the union of all clients' data, no aggregation.
 
-    Each round one node (the lowest node id) is asked, through the clients' ``centralized``
-    action, to train the global model for ``union-steps = local-steps x sampled clients`` steps (the
+    Each round one node is asked, through the clients' ``centralized`` action, to train the
+    global model for ``union-steps = local-steps x sampled clients`` steps (the
     federation's total number of gradient steps) on batches drawn from the union of every
     partition's training split; in simulation every node can build every partition's data.
     Its reply becomes the next model. No privacy; every node still evaluates the model on
     its held-out split.
+
+    The trainer is the sampled node that comes first in the grid's order, which the
+    ServerApp makes partition order (:class:`umeda_flwr.sampling.PartitionOrderedGrid`).
+    The trainer's batches are drawn from a stream of its partition ID, so the lowest *node
+    ID*, which the SuperLink draws anew each run, made two runs of one config train on
+    different batches (measured: 252.9 and 258.0 mm MPJPE, seed 0 of the benchmark).
     """
 
     def __init__(self, *, local_steps: int, **fedavg_kwargs: Any) -> None:
@@ -351,7 +357,9 @@ class CentralizedStrategy(FedAvg):
         if not messages:
             return []
         log(INFO, "configure_train: centralized, %d steps on the union of the data", steps)
-        return routed([min(messages, key=lambda m: m.metadata.dst_node_id)], CENTRALIZED)
+        place = {node: i for i, node in enumerate(grid.get_node_ids())}
+        first = min(messages, key=lambda m: place.get(m.metadata.dst_node_id, len(place)))
+        return routed([first], CENTRALIZED)
 
 
 __all__ = [

@@ -374,12 +374,15 @@ def test_local_strategy_keeps_the_global_model_and_means_global_metrics(task_ide
 
 def test_centralized_asks_one_node_for_the_federations_steps(task_identity):
     strategy = CentralizedStrategy(local_steps=7, min_available_nodes=1)
-    msgs = list(
-        strategy.configure_train(
-            3, _rec({"w": np.zeros(1, np.float32)}), ConfigRecord(), FakeGrid([40, 10, 30])
+    # The grid lists nodes in partition order (the ServerApp's PartitionOrderedGrid); the
+    # trainer is the first of them whatever the node IDs, which change from run to run.
+    for grid in ([40, 10, 30], [10, 30, 40], [30, 40, 10]):
+        msgs = list(
+            strategy.configure_train(
+                3, _rec({"w": np.zeros(1, np.float32)}), ConfigRecord(), FakeGrid(grid)
+            )
         )
-    )
-    assert len(msgs) == 1 and msgs[0].metadata.dst_node_id == 10
+        assert len(msgs) == 1 and msgs[0].metadata.dst_node_id == grid[0]
     config = msgs[0].content["config"]
     assert msgs[0].metadata.message_type == "train.centralized" and config[UNION_STEPS] == 21
 
