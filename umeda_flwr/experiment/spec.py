@@ -51,9 +51,6 @@ ANALYSIS_KEYS = {
 }
 # Keys that name where a run writes, not what it computes (ignored when reusing a run).
 LOCATION_KEYS = ("output-dir", "run-name")
-# Keys of a method file that are not run-config keys: the method's simulated clients
-# (overrides _experiment.toml's ``supernodes``; a client-scalability sweep needs one per point).
-METHOD_KEYS = ("supernodes",)
 
 
 class ExperimentError(ValueError):
@@ -145,7 +142,12 @@ def read_overrides(path: Path) -> dict[str, Any]:
 
 
 def read_method(path: Path) -> Method:
-    """One method file: its run-config overrides and its own ``supernodes``, if set."""
+    """One method file: its run-config overrides and its own ``supernodes``, if set.
+
+    ``supernodes`` is the one key of a method file that is not a run-config key: the
+    method's number of simulated clients, overriding ``_experiment.toml``'s (a
+    client-scalability sweep needs one per point).
+    """
     overrides = read_overrides(path)
     supernodes = overrides.pop("supernodes", None)
     if supernodes is not None and (
@@ -277,7 +279,6 @@ def _flat(table: dict[str, Any], where: str) -> dict[str, Any]:
 __all__ = [
     "ANALYSIS_KEYS",
     "LOCATION_KEYS",
-    "METHOD_KEYS",
     "SETTINGS_FILE",
     "Experiment",
     "ExperimentError",
