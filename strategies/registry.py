@@ -9,7 +9,7 @@ user swaps in their own strategy without editing this code.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from logging import WARNING
 
 from flwr.common import log
@@ -27,10 +27,11 @@ from strategies.private_sum import PrivateSum
 from strategies.robust import Robust, RobustReplies
 from strategies.umeda import UmedaStrategy
 from strategies.upload import CompactUpload
+from umeda_flwr.aggregation import ServerMomentum
 from umeda_flwr.config import SUM_MECHANISMS, ConfigError, UmedaConfig
 from umeda_flwr.data.federation import num_actions
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
-from umeda_flwr.nn.model import build_model, kernel_keys
+from umeda_flwr.nn.model import build_model, kernel_keys, locator_keys
 from umeda_flwr.privacy.accounting import run_calibration
 from umeda_flwr.upload import run_layout
 
@@ -57,7 +58,8 @@ def _fedavg(cfg: UmedaConfig) -> Strategy:
 
 @register("umeda")
 def _umeda(cfg: UmedaConfig) -> Strategy:
-    keys = kernel_keys(build_model(cfg.model, num_actions=num_actions(cfg)).state_dict())
+    state_keys = list(build_model(cfg.model, num_actions=num_actions(cfg)).state_dict())
+    keys = kernel_keys(state_keys)
     diff = cfg.diffusion
     aggregator = DiffGNOAggregator.from_config(diff, len(keys) * diff.rank**2, seed=cfg.seed)
     kernel = cfg.aggregation.kernel
@@ -80,8 +82,15 @@ def _umeda(cfg: UmedaConfig) -> Strategy:
         residual=cfg.aggregation.residual,
         aggregator=aggregator,
         robust=robust_rule(cfg),
+        momentum=locator_momentum(cfg, state_keys),
         **sampling_kwargs(cfg),
     )
+
+
+def locator_momentum(cfg: UmedaConfig, state_keys: Iterable[str]) -> ServerMomentum | None:
+    """``aggregation.locator-momentum`` on the Wi-Fi locator's keys; None when it is 0."""
+    beta = cfg.aggregation.locator_momentum
+    return ServerMomentum(locator_keys(state_keys), beta) if beta > 0 else None
 
 
 @register("fedprox")

@@ -9,7 +9,7 @@ Flower's own.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from logging import INFO
+from logging import INFO, WARNING
 from typing import Any
 
 import numpy as np
@@ -21,6 +21,7 @@ from flwr.serverapp.strategy import FedAvg
 from umeda_flwr.aggregation import (
     SPECTRAL_AGGREGATIONS,
     RobustRule,
+    ServerMomentum,
     aggregate_kernels,
     array_values,
     modality_aware_average,
@@ -57,6 +58,9 @@ class UmedaStrategy(FedAvg):
         A Byzantine-robust rule (``strategies.robust.Robust``) in place of the weighted mean:
         on every group of keys over the clients that trained them, and on the kernels'
         spectral states (Diff-GNO then fits only the states the rule keeps).
+    momentum
+        Server momentum on a few keys after the aggregate (the Wi-Fi locator's by default
+        through ``aggregation.locator-momentum``); None for none.
     **fedavg_kwargs
         Sampling and record-key arguments of :class:`flwr.serverapp.strategy.FedAvg`.
 
@@ -72,6 +76,7 @@ class UmedaStrategy(FedAvg):
         residual: str = "drop",
         aggregator: DiffGNOAggregator | None = None,
         robust: RobustRule | None = None,
+        momentum: ServerMomentum | None = None,
         **fedavg_kwargs: Any,
     ) -> None:
         super().__init__(**fedavg_kwargs)
@@ -95,15 +100,29 @@ class UmedaStrategy(FedAvg):
         self.residual = residual
         self.aggregator = aggregator or DiffGNOAggregator(len(self.kernel_keys) * rank * rank)
         self.robust = robust
+        self.momentum = momentum
         self._global: dict[str, np.ndarray] | None = None
 
     def state_dict(self) -> dict[str, Any]:
-        """The server state a resumed run needs: the Diff-GNO score model and optimizer."""
-        return {"diffgno": self.aggregator.state_dict()}
+        """What a resumed run needs: Diff-GNO's score model and optimizer, the momentum."""
+        state: dict[str, Any] = {"diffgno": self.aggregator.state_dict()}
+        if self.momentum is not None:
+            state["momentum"] = self.momentum.state_dict()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state_dict` returned."""
         self.aggregator.load_state_dict(state["diffgno"])
+        if self.momentum is None:
+            return
+        if "momentum" in state:
+            self.momentum.load_state_dict(state["momentum"])
+        else:
+            log(
+                WARNING,
+                "Resume: the checkpoint holds no server momentum (it was saved without "
+                "aggregation.locator-momentum); its velocity restarts from zero",
+            )
 
     def summary(self) -> None:
         """Log the strategy's settings, Flower style."""
@@ -123,6 +142,14 @@ class UmedaStrategy(FedAvg):
             log(INFO, "\t├──> Other keys: modality-aware FedAvg (weighted by examples)")
         else:
             log(INFO, "\t├──> Other keys, per group of clients that trained them: %s", self.robust)
+        if self.momentum is not None:
+            log(
+                INFO,
+                "\t├──> Server momentum %.3g on %d keys (%s, ...)",
+                self.momentum.beta,
+                len(self.momentum.keys),
+                self.momentum.keys[0],
+            )
         super().summary()
 
     def configure_train(
@@ -172,6 +199,8 @@ class UmedaStrategy(FedAvg):
                 robust=self.robust,
             )
             new.update(kernels)
+        if self.momentum is not None:
+            new = self.momentum.step(self._global, new, set().union(*trained))
         if self.robust is not None and hasattr(self.robust, "report"):
             self.robust.report(server_round)
         arrays = ArrayRecord({k: Array(np.ascontiguousarray(new[k])) for k in self._global})

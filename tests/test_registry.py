@@ -37,6 +37,16 @@ def test_registry_fedavg_uses_the_sampling_config():
     assert type(strategy) is FedAvg and strategy.fraction_train == 0.5
 
 
+def test_umeda_puts_its_server_momentum_on_the_wifi_locator_only():
+    strategy = build_strategy(_cfg(**{"strategy": "umeda"}))
+    keys = strategy.momentum.keys
+    assert strategy.momentum.beta == 0.5
+    assert keys and all(k.startswith("wifi_locator.") for k in keys)
+    assert len(keys) == 6  # three Linear layers, weight and bias
+    off = build_strategy(_cfg(**{"strategy": "umeda", "aggregation.locator-momentum": 0.0}))
+    assert off.momentum is None
+
+
 def test_import_path_class_and_factory(user_module):
     assert type(build_strategy(_cfg(strategy="user_strats:MyFedAvg"))) is user_module.MyFedAvg
     prox = build_strategy(_cfg(**{"strategy": "user_strats:make_prox", "fraction-train": 0.25}))

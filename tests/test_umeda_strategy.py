@@ -15,7 +15,7 @@ from flwr.app import (
 
 from strategies.umeda import UmedaStrategy
 from tests.support import reply_metadata
-from umeda_flwr.aggregation import aggregate_kernels, modality_aware_average
+from umeda_flwr.aggregation import ServerMomentum, aggregate_kernels, modality_aware_average
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator, project, singular_bases
 
 D = 6
@@ -253,3 +253,73 @@ def test_strategy_top_r_mean_never_touches_the_diffusion_model():
     assert not np.allclose(arrays[KERNELS[0]].numpy(), g[KERNELS[0]])
     after = list(s.aggregator.model.parameters())
     assert all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
+
+
+def test_server_momentum_is_fedavgm_on_its_keys_only():
+    # Prepare: the Wi-Fi tokenizer stands in for the locator; two rounds of known means.
+    beta = 0.5
+    key = "tokenizers.wifi-csi.w"
+    s = _strategy(kernel_aggregation="fedavg", momentum=ServerMomentum([key], beta))
+    g0 = _global()
+    everything = set(g0)
+    # Execute: round 1, every client moves every key by +2.
+    out1, _ = s.aggregate_train(1, [_reply({k: v + 2.0 for k, v in g0.items()}, everything, 5, 1)])
+    g1 = {k: v.numpy() for k, v in out1.items()}
+    s._global = g1
+    # Round 2, the mean moves every key by -1.
+    out2, _ = s.aggregate_train(2, [_reply({k: v - 1.0 for k, v in g1.items()}, everything, 5, 1)])
+    g2 = {k: v.numpy() for k, v in out2.items()}
+    # Assert: by hand, v1 = 2, x1 = x0 + 2; v2 = 0.5 * 2 - 1 = 0, x2 = x1.
+    np.testing.assert_allclose(g1[key], g0[key] + 2.0, rtol=1e-6)
+    np.testing.assert_allclose(g2[key], g1[key], rtol=1e-6)
+    # Every other key is the plain mean.
+    np.testing.assert_allclose(g2["head.b"], g1["head.b"] - 1.0, rtol=1e-6)
+    np.testing.assert_allclose(g2[KERNELS[1]], g1[KERNELS[1]] - 1.0, rtol=1e-6)
+
+
+def test_server_momentum_skips_rounds_that_did_not_train_its_keys():
+    key = "tokenizers.wifi-csi.w"
+    momentum = ServerMomentum([key], 0.9)
+    x = {key: np.zeros(4, np.float32), "head.b": np.zeros(2, np.float32)}
+    # Round 1 trains the key: velocity 1.
+    first = momentum.step(x, {key: np.ones(4, np.float32), "head.b": np.ones(2)}, {key, "head.b"})
+    np.testing.assert_allclose(first[key], 1.0)
+    # Round 2: nobody trained it, so it stays where the mean left it (= the sent value) ...
+    second = momentum.step(first, {key: first[key], "head.b": np.ones(2)}, {"head.b"})
+    np.testing.assert_array_equal(second[key], first[key])
+    # ... and the velocity is kept: round 3's step adds 0.9 * 1 to its own mean move of 0.
+    third = momentum.step(second, {key: second[key], "head.b": np.ones(2)}, {key})
+    np.testing.assert_allclose(third[key], 1.9, rtol=1e-6)
+    assert third[key].dtype == np.float32
+
+
+def test_server_momentum_resumes_exactly_from_its_state():
+    key = "tokenizers.wifi-csi.w"
+    rng = np.random.default_rng(3)
+    means = [rng.normal(size=4).astype(np.float32) for _ in range(4)]
+
+    def run(momentum, x, rounds):
+        for mean in rounds:
+            x = momentum.step({key: x}, {key: mean}, {key})[key]
+        return x
+
+    straight = run(ServerMomentum([key], 0.6), np.zeros(4, np.float32), means)
+    first = ServerMomentum([key], 0.6)
+    halfway = run(first, np.zeros(4, np.float32), means[:2])
+    resumed = ServerMomentum([key], 0.6)
+    resumed.load_state_dict(first.state_dict())
+    np.testing.assert_array_equal(run(resumed, halfway, means[2:]), straight)
+    # The strategy saves it beside Diff-GNO's state and restores it.
+    s = _strategy(momentum=first)
+    t = _strategy(momentum=ServerMomentum([key], 0.6))
+    t.load_state_dict(s.state_dict())
+    np.testing.assert_array_equal(t.momentum.velocity[key], first.velocity[key])
+
+
+def test_server_momentum_rejects_bad_settings():
+    with pytest.raises(ValueError, match="in \\[0, 1\\)"):
+        ServerMomentum(["a"], 1.0)
+    with pytest.raises(ValueError, match="at least one key"):
+        ServerMomentum([], 0.5)
+    with pytest.raises(KeyError, match="missing from the model"):
+        ServerMomentum(["nope"], 0.5).step({"a": np.zeros(1)}, {"a": np.zeros(1)}, {"nope"})

@@ -12,6 +12,8 @@
   out-of-subspace residual, and applied with server step ``eta_s``. Without an aggregator
   the consensus is the example-weighted mean of the states ("top-r-mean": the paper's
   Table a_agg row that keeps Diff-GNO's projection and drops its diffusion).
+- :class:`ServerMomentum`: FedAvgM's heavy-ball step on a few keys (the Wi-Fi locator's:
+  docs/model.md, "Server momentum on the Wi-Fi locator").
 """
 
 from __future__ import annotations
@@ -27,6 +29,62 @@ from umeda_flwr.config import RESIDUALS
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator, project, reconstruct, singular_bases
 
 SPECTRAL_AGGREGATIONS = ("diffgno", "top-r-mean")  # the ones that go through aggregate_kernels
+
+
+class ServerMomentum:
+    """FedAvgM's server step (Hsu et al. 2019, server lr 1) on the keys ``keys`` only.
+
+    Per key, with ``x`` the model the clients were sent and ``mean`` the round's aggregate:
+    ``v <- beta v + (mean - x)`` and the new value is ``x + v``, in float64, cast back to the
+    key's dtype. A key that no reply trained this round keeps its value and its velocity, so
+    a round without Wi-Fi clients does not move the locator on momentum alone. The
+    velocity is the server state a resumed run needs (:meth:`state_dict`).
+    """
+
+    def __init__(self, keys: Sequence[str], beta: float) -> None:
+        if not 0.0 <= beta < 1.0:
+            raise ValueError(f"server momentum must be in [0, 1), got {beta}")
+        if not keys:
+            raise ValueError("server momentum needs at least one key")
+        self.keys = list(keys)
+        self.beta = beta
+        self.velocity: dict[str, np.ndarray] = {}
+
+    def step(
+        self,
+        sent: Mapping[str, np.ndarray],
+        mean: Mapping[str, np.ndarray],
+        trained: set[str],
+    ) -> dict[str, np.ndarray]:
+        """``mean`` with the momentum step applied to every key of ``keys`` in ``trained``."""
+        missing = [k for k in self.keys if k not in sent or k not in mean]
+        if missing:
+            raise KeyError(f"server momentum keys missing from the model: {missing[:3]}")
+        out = dict(mean)
+        for key in self.keys:
+            if key not in trained:
+                continue
+            x = np.asarray(sent[key], dtype=np.float64)
+            delta = np.asarray(mean[key], dtype=np.float64) - x
+            previous = self.velocity.get(key)
+            velocity = delta if previous is None else self.beta * previous + delta
+            self.velocity[key] = velocity
+            out[key] = (x + velocity).astype(np.asarray(mean[key]).dtype)
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        """The velocity of every key that has one, as tensors (what a checkpoint stores)."""
+        return {"velocity": {k: torch.from_numpy(v.copy()) for k, v in self.velocity.items()}}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        unknown = sorted(set(state["velocity"]) - set(self.keys))
+        if unknown:
+            raise KeyError(f"saved server momentum for keys this strategy has not: {unknown[:3]}")
+        self.velocity = {k: v.numpy().astype(np.float64) for k, v in state["velocity"].items()}
+
+    def __repr__(self) -> str:
+        return f"ServerMomentum(beta={self.beta}, keys={len(self.keys)})"
 
 
 def modality_aware_average(

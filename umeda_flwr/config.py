@@ -285,7 +285,10 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class AggregationConfig:
-    """How UmedaStrategy updates the kernel blocks (run-config prefix ``aggregation.``)."""
+    """How UmedaStrategy aggregates (run-config prefix ``aggregation.``).
+
+    The kernel blocks, a robust rule, and the server momentum on the Wi-Fi locator.
+    """
 
     kernel: str = "diffgno"
     eta_s: float = 1.0
@@ -293,6 +296,7 @@ class AggregationConfig:
     robust: str = "none"
     hostile: int = 1
     trim: float = 0.2
+    locator_momentum: float = 0.5
 
     def __post_init__(self) -> None:
         _check(
@@ -313,6 +317,11 @@ class AggregationConfig:
         )
         _check(self.hostile >= 0, "aggregation.hostile", f"must be >= 0, got {self.hostile}")
         _check(0.0 <= self.trim < 0.5, "aggregation.trim", f"must be in [0, 0.5), got {self.trim}")
+        _check(
+            0.0 <= self.locator_momentum < 1.0,
+            "aggregation.locator-momentum",
+            f"must be in [0, 1), got {self.locator_momentum}",
+        )
         _check(
             self.robust == "none" or self.kernel == "fedavg" or self.residual == "drop",
             "aggregation.robust",

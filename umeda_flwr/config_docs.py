@@ -168,6 +168,10 @@ KEY_HELP: dict[str, str] = {
         "Bulyan: `n >= 4f + 3`)"
     ),
     "aggregation.trim": "share of values `trimmed-mean` drops at each end of every coordinate",
+    "aggregation.locator-momentum": (
+        "server momentum (FedAvgM's, server lr 1) on the Wi-Fi locator's keys after the "
+        "aggregate; 0 for none (see [model.md](model.md))"
+    ),
     # diffusion.
     "diffusion.rank": "rank r of the spectral projection (<= `model.d-model`)",
     "diffusion.sigma-min": "VE-SDE schedule: smallest noise scale",

@@ -5,7 +5,8 @@ the default 12-client federation with modality-aware FedAvg in one process: each
 every client starts from the global weights and runs :func:`umeda_flwr.training.train_local`
 on its split (the ClientApp's own loop and learning rates), and each key is averaged
 over the clients that trained it (``trained_keys``), weighted by examples, as UmedaStrategy
-does for every non-kernel key. It prints the per-profile scores on a global held-out set of
+does for every non-kernel key, then the Wi-Fi locator takes UmedaStrategy's server momentum
+(``aggregation.locator-momentum``). It prints the per-profile scores on a global held-out set of
 people no client has (``--test-seed``) every 5 rounds, and both trivial references.
 
 This is the fast loop for comparing model changes on paired seeds, without Ray, messages or
@@ -20,7 +21,7 @@ from collections.abc import Sequence
 
 import torch
 
-from umeda_flwr.aggregation import modality_aware_average
+from umeda_flwr.aggregation import ServerMomentum, modality_aware_average
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.federation import load_client, load_global, num_actions
 from umeda_flwr.evaluation import (
@@ -32,7 +33,7 @@ from umeda_flwr.evaluation import (
     reference_scores,
     score,
 )
-from umeda_flwr.nn.model import build_model, trained_keys
+from umeda_flwr.nn.model import build_model, locator_keys, trained_keys
 from umeda_flwr.seeds import derived_generator
 from umeda_flwr.training import predict, to_tensors, train_local
 
@@ -56,6 +57,8 @@ def federated_fit(
     log(f"data ready in {time.perf_counter() - started:.1f} s")
     model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
     state = {k: v.clone() for k, v in model.state_dict().items()}
+    beta = cfg.aggregation.locator_momentum
+    momentum = ServerMomentum(locator_keys(state), beta) if beta > 0 else None
     report: Report = {}
     for server_round in range(1, cfg.num_server_rounds + 1):
         replies = []
@@ -75,7 +78,7 @@ def federated_fit(
             keys = set(trained_keys(state, client.profile.sensors.modalities))
             local = {k: v.clone() for k, v in model.state_dict().items()}
             replies.append((local, keys, result.num_examples))
-        state = _modality_aware_mean(state, replies)
+        state = _modality_aware_mean(state, replies, momentum)
         if server_round % every == 0 or server_round == cfg.num_server_rounds:
             model.load_state_dict(state)
             report = score(held, Estimates.join([predict(model, t) for t in tensors]))
@@ -89,14 +92,22 @@ def federated_fit(
 def _modality_aware_mean(
     state: dict[str, torch.Tensor],
     replies: Sequence[tuple[dict[str, torch.Tensor], set[str], int]],
+    momentum: ServerMomentum | None = None,
 ) -> dict[str, torch.Tensor]:
-    """UmedaStrategy's :func:`~umeda_flwr.aggregation.modality_aware_average`, on tensors."""
+    """UmedaStrategy's :func:`~umeda_flwr.aggregation.modality_aware_average`, on tensors.
+
+    Then its server momentum on the Wi-Fi locator, where the run has one.
+    """
+    sent = {k: v.numpy() for k, v in state.items()}
+    trained = [keys for _, keys, _ in replies]
     mean = modality_aware_average(
-        {k: v.numpy() for k, v in state.items()},
+        sent,
         [{k: v.numpy() for k, v in local.items()} for local, _, _ in replies],
-        [keys for _, keys, _ in replies],
+        trained,
         [n for _, _, n in replies],
     )
+    if momentum is not None:
+        mean = momentum.step(sent, mean, set().union(*trained))
     return {k: torch.from_numpy(v) for k, v in mean.items()}
 
 

@@ -290,6 +290,11 @@ def kernel_keys(state_keys: Iterable[str]) -> list[str]:
     return [k for k in state_keys if k.startswith("layers.") and k.endswith(KERNEL_SUFFIX)]
 
 
+def locator_keys(state_keys: Iterable[str]) -> list[str]:
+    """The Wi-Fi locator's keys (UmedaStrategy's ``aggregation.locator-momentum`` block)."""
+    return [k for k in state_keys if k.startswith(f"{WIFI_LOCATOR}.")]
+
+
 # The task heads, each an MLP ending in one Linear readout.
 HEADS = (OFFSET_HEAD, WIFI_LOCATOR, ABSOLUTE_LOCATION_HEAD, "pose_head", "action_head")
 
