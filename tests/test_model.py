@@ -247,18 +247,16 @@ def test_key_groups():
     assert "modality_embedding.lidar" not in wifi and "modality_embedding.wifi-csi" in wifi
     assert set(kernel_keys(keys)) <= wifi
     assert set(trained_keys(keys, MODALITIES)) == set(keys)
-    # Location heads: only the ones a client's samples run.
+    # Location heads: the offset head and the locator only where a client's samples run them.
     lidar = set(trained_keys(keys, ["lidar", "mmwave"]))
-    assert not any(k.startswith("location_head.") for k in lidar)
     assert any(k.startswith("offset_head.") for k in lidar)
     assert not any(k.startswith("offset_head.") for k in wifi)
     assert any(k.startswith("wifi_locator.") for k in wifi)
     assert not any(k.startswith("wifi_locator.") for k in lidar)
-    # The absolute head serves only samples with neither a cloud nor Wi-Fi (depth).
-    assert not any(k.startswith("location_head.") for k in wifi)
+    # The absolute head everywhere: every located sample fits it (on detached features).
     mixed = set(trained_keys(keys, ["wifi-csi", "lidar", "mmwave"]))
-    assert not any(k.startswith("location_head.") for k in mixed)
-    assert any(k.startswith("location_head.") for k in trained_keys(keys, ["depth"]))
+    for sensors in (lidar, wifi, mixed, set(trained_keys(keys, ["depth"]))):
+        assert any(k.startswith("location_head.") for k in sensors)
 
 
 def test_random_features_are_not_parameters_and_follow_the_seed():
@@ -314,3 +312,32 @@ def test_trainable_keys_are_the_readouts_and_the_kernels():
     assert set(both) == set(heads) | set(kernel_keys(names))
     with pytest.raises(ValueError, match="trainable"):
         trainable_keys(model, "encoder")
+
+
+def test_the_absolute_head_learns_on_located_rows_without_touching_the_encoder():
+    model = build_model(CFG, num_actions=5)
+    batch = _batch(modalities=("lidar", "mmwave"))
+    out = model(batch)
+    # Every row has a cloud: all are located, and the head's estimate comes back for them.
+    assert torch.equal(out.absolute_rows, torch.ones(3, dtype=torch.bool))
+    with torch.no_grad():
+        expected = LOCATION_UNIT_M * model.location_head(_features(model, batch))
+    assert torch.allclose(out.absolute_location, expected, atol=1e-5)
+    # Its loss reaches the head only: the features it reads are detached.
+    ((out.absolute_location - 1.0) ** 2).sum().backward()
+    for name, p in model.named_parameters():
+        touched = p.grad is not None and bool(p.grad.abs().sum() > 0)
+        assert touched == name.startswith("location_head."), name
+
+
+def test_a_sample_whose_only_stream_came_back_empty_is_located_by_the_absolute_head():
+    model = build_model(CFG, num_actions=5).eval()
+    batch = _batch(modalities=("lidar", "mmwave"))
+    # Row 0: no LiDAR stream, and its radar frame holds no point.
+    batch.present["lidar"] = torch.tensor([False, True, True])
+    batch.masks["mmwave"][0] = False
+    with torch.no_grad():
+        out = model(batch)
+        head = LOCATION_UNIT_M * model.location_head(_features(model, batch))
+    assert torch.allclose(out.location[0], head[0], atol=1e-5)
+    assert torch.equal(out.absolute_rows, torch.tensor([False, True, True]))

@@ -17,6 +17,7 @@ from umeda_flwr.nn.model import ModelOutput, SensorBatch, build_model
 from umeda_flwr.training import (
     make_optimizer,
     predict,
+    sample_losses,
     single_stream_view,
     task_loss,
     task_metrics,
@@ -181,3 +182,21 @@ def test_a_short_centralized_fit_beats_the_per_scene_mean(profile):
     placed = relative.mean(0)[None].repeat(len(test), 0)
     placed[..., :2] += test.location[:, None]
     assert scores["pa_mpjpe_mm"] < metrics.pa_mpjpe_mm(placed, test.pose)
+
+
+def test_the_absolute_head_is_fitted_on_the_rows_another_path_locates():
+    zeros = {"pose": torch.zeros(2, 17, 3), "location": torch.zeros(2, 2)}
+    logits = torch.zeros(2, 4)
+    plain = ModelOutput(**zeros, action_logits=logits)
+    with_head = ModelOutput(
+        **zeros,
+        action_logits=logits,
+        absolute_location=torch.tensor([[6.0, 8.0], [1.0, 0.0]]),
+        absolute_rows=torch.tensor([True, False]),
+    )
+    labels = (torch.zeros(2, 17, 3), torch.zeros(2, 2), torch.zeros(2, dtype=torch.long))
+    # Row 0's head misses by 10 m: 100 m^2 over the batch of 2; row 1 is not a located row.
+    extra = task_loss(with_head, *labels) - task_loss(plain, *labels)
+    assert math.isclose(float(extra), 50.0, rel_tol=1e-6)
+    per_row = sample_losses(with_head, *labels) - sample_losses(plain, *labels)
+    assert torch.allclose(per_row, torch.tensor([100.0, 0.0]))

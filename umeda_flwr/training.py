@@ -85,6 +85,10 @@ def task_loss(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) 
         # once (on the others it is the location), in the same per-sample units.
         miss = ((out.wifi_location - location) ** 2).sum(-1)
         location_loss = location_loss + (miss * out.wifi_rows).sum() / len(location)
+    if out.absolute_rows is not None and out.absolute_location is not None:
+        # The absolute head on the rows another path locates (its features detached).
+        miss = ((out.absolute_location - location) ** 2).sum(-1)
+        location_loss = location_loss + (miss * out.absolute_rows).sum() / len(location)
     relative_loss = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
     if bool((action >= 0).all()):
         action_loss = F.cross_entropy(
@@ -110,6 +114,10 @@ def sample_losses(out: ModelOutput, pose: Tensor, location: Tensor, action: Tens
     if out.wifi_rows is not None and out.wifi_location is not None:
         location_loss = location_loss + ((out.wifi_location - location) ** 2).sum(-1) * (
             out.wifi_rows
+        )
+    if out.absolute_rows is not None and out.absolute_location is not None:
+        location_loss = location_loss + ((out.absolute_location - location) ** 2).sum(-1) * (
+            out.absolute_rows
         )
     relative = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
     action_loss = _action_losses(out.action_logits, action)

@@ -74,6 +74,12 @@ class ModelOutput:
     ``wifi_location`` ``(B, 2)`` is the Wi-Fi locator's estimate on the rows ``wifi_rows``
     where it is *not* the location (a cloud anchors them): the training loss fits it there
     too (``umeda_flwr.training.task_loss``). None when the batch has no such row.
+
+    ``absolute_location`` ``(B, 2)`` is the absolute head's estimate, from features it cannot
+    change (detached), on the rows ``absolute_rows`` that a cloud or Wi-Fi locates: the loss
+    fits it there as well, so the head is trained in every federation. It is the location
+    of a sample whose streams all came back empty (a radar frame with no point), which
+    before was an untrained head's output, metres off.
     """
 
     pose: Tensor
@@ -81,6 +87,8 @@ class ModelOutput:
     action_logits: Tensor
     wifi_location: Tensor | None = None
     wifi_rows: Tensor | None = None
+    absolute_location: Tensor | None = None
+    absolute_rows: Tensor | None = None
 
 
 class EncoderLayer(nn.Module):
@@ -168,12 +176,18 @@ class UmedaModel(nn.Module):
         offset = torch.cat([location, torch.zeros_like(location[:, :1])], dim=-1)
         auxiliary = has_wifi & anchored
         fit_wifi = bool(auxiliary.any())
+        located = anchored | has_wifi
+        fit_absolute = bool(located.any())
         return ModelOutput(
             pose=relative + offset.unsqueeze(1),
             location=location,
             action_logits=self.action_head(features),
             wifi_location=wifi if fit_wifi else None,
             wifi_rows=auxiliary if fit_wifi else None,
+            absolute_location=(
+                LOCATION_UNIT_M * self.location_head(features.detach()) if fit_absolute else None
+            ),
+            absolute_rows=located if fit_absolute else None,
         )
 
     def anchor(self, batch: SensorBatch) -> tuple[Tensor, Tensor]:
@@ -334,9 +348,9 @@ def trained_keys(state_keys: Iterable[str], modalities: Iterable[str]) -> list[s
     """Keys that a client with sensors ``modalities`` trains.
 
     All but other sensors' own (tokenizer, modality embedding, the Wi-Fi locator) and the
-    location heads its samples never use: a client with no point sensor never runs the
-    offset head, and one whose sensors are all point clouds or Wi-Fi never the absolute
-    head (each of its samples keeps at least one stream, so each has a cloud or Wi-Fi).
+    offset head where its samples never run it (a client with no point sensor). Every
+    client trains the absolute head: it is the location where no stream locates the sample,
+    and elsewhere an auxiliary fit on detached features (:class:`ModelOutput`).
     """
     modalities = set(modalities)
     others = [m for m in MODALITIES if m not in modalities]
@@ -345,8 +359,6 @@ def trained_keys(state_keys: Iterable[str], modalities: Iterable[str]) -> list[s
         skipped.append(f"{OFFSET_HEAD}.")
     if "wifi-csi" not in modalities:
         skipped.append(f"{WIFI_LOCATOR}.")
-    if modalities <= {*POINT_MODALITIES, "wifi-csi"}:
-        skipped.append(f"{ABSOLUTE_LOCATION_HEAD}.")
     own_keys = {f"modality_embedding.{m}" for m in others}
     prefixes = tuple(skipped)
     return [k for k in state_keys if not (k.startswith(prefixes) or k in own_keys)]
