@@ -31,7 +31,7 @@ from umeda_flwr.checkpoint import (
     save_checkpoint,
     strategy_state,
 )
-from umeda_flwr.config import CHECKPOINT_FILE, ConfigError, UmedaConfig
+from umeda_flwr.config import CHECKPOINT_FILE, PREDATING_VALUES, ConfigError, UmedaConfig
 from umeda_flwr.messages import PRIOR_RELEASES
 from umeda_flwr.nn.model import build_model
 
@@ -322,3 +322,15 @@ def test_init_from_starts_the_run_from_that_model_and_refuses_one_that_does_not_
         server_app.load_initial_model(model, tmp_path / "junk.pt")
     with pytest.raises(ConfigError, match="init-from"):
         UmedaConfig.from_run_config({"init-from": str(tmp_path / "none")}).check_init_from()
+
+
+def test_a_checkpoint_older_than_a_behaviour_changing_key_resumes_only_at_its_old_value():
+    from umeda_flwr.checkpoint import check_resumable
+
+    config = UmedaConfig.from_run_config(run_config(**{"num-server-rounds": 1})).to_run_config()
+    older = {k: v for k, v in config.items() if k not in PREDATING_VALUES}
+    checkpoint = Checkpoint(1, {"w": torch.zeros(2)}, None, [], older, 0.0)
+    now = {**config, "num-server-rounds": 2}
+    with pytest.raises(ConfigError, match="logit-adjustment: False -> True"):
+        check_resumable(checkpoint, UmedaConfig.from_run_config(now))
+    check_resumable(checkpoint, UmedaConfig.from_run_config({**now, **PREDATING_VALUES}))

@@ -10,7 +10,7 @@ import pytest
 import tomli_w
 import torch
 
-from umeda_flwr.config import UmedaConfig
+from umeda_flwr.config import PREDATING_VALUES, UmedaConfig
 from umeda_flwr.experiment import (
     SUMMARY_COLUMNS,
     ExperimentError,
@@ -556,6 +556,14 @@ def test_a_stored_run_that_predates_a_key_is_reused_at_that_keys_default(tmp_pat
     assert find_reusable(out, config, 12) == old / "a-seed0.json"
     assert find_reusable(out, {**config, "data.scenes": "E01,E02"}, 12) is None
     assert find_reusable(out, config, 3) is None
+    # A run made before a key whose new default changed the computation ran at the old value.
+    assert config["aggregation.locator-momentum"] != 0.0 and config["logit-adjustment"]
+    older = {k: v for k, v in stored.items() if k not in PREDATING_VALUES}
+    (old / "a-seed0.json").write_text(
+        json.dumps({"config": older, "final": {"num_partitions": 12}})
+    )
+    assert find_reusable(out, config, 12) is None
+    assert find_reusable(out, {**config, **PREDATING_VALUES}, 12) == old / "a-seed0.json"
     # A stored key the code no longer knows matches nothing.
     stored["gone-key"] = 1
     (old / "a-seed0.json").write_text(

@@ -15,6 +15,7 @@ from umeda_flwr.data.types import SensingData
 from umeda_flwr.evaluation import Labels, scene_mean_prediction
 from umeda_flwr.nn.model import ModelOutput, SensorBatch, build_model
 from umeda_flwr.training import (
+    label_log_prior,
     make_optimizer,
     predict,
     sample_losses,
@@ -54,20 +55,30 @@ def test_single_stream_view_probability():
     assert single_stream_view(batch, 0.0, generator=torch.Generator()) is batch
 
 
-def test_the_wifi_locator_is_also_fitted_where_a_cloud_locates():
+@pytest.mark.parametrize(
+    ("estimate", "rows"),
+    [
+        # The Wi-Fi locator where a cloud locates the sample.
+        ("wifi_location", "wifi_rows"),
+        # The absolute head where a cloud or Wi-Fi does (on detached features).
+        ("absolute_location", "absolute_rows"),
+    ],
+)
+def test_auxiliary_location_estimates_are_fitted_on_their_rows_only(estimate, rows):
     zeros = {"pose": torch.zeros(2, 17, 3), "location": torch.zeros(2, 2)}
     logits = torch.zeros(2, 4)
     plain = ModelOutput(**zeros, action_logits=logits)
-    with_wifi = ModelOutput(
+    extra_output = ModelOutput(
         **zeros,
         action_logits=logits,
-        wifi_location=torch.tensor([[1.0, 0.0], [3.0, 4.0]]),
-        wifi_rows=torch.tensor([False, True]),
+        **{estimate: torch.tensor([[1.0, 0.0], [3.0, 4.0]]), rows: torch.tensor([False, True])},
     )
     labels = (torch.zeros(2, 17, 3), torch.zeros(2, 2), torch.zeros(2, dtype=torch.long))
-    # Row 1's locator misses by 5 m: 25 m^2, averaged over the batch of 2; row 0 is ignored.
-    extra = task_loss(with_wifi, *labels) - task_loss(plain, *labels)
+    # Row 1's estimate misses by 5 m: 25 m^2, averaged over the batch of 2; row 0 is ignored.
+    extra = task_loss(extra_output, *labels) - task_loss(plain, *labels)
     assert math.isclose(float(extra), 12.5, rel_tol=1e-6)
+    per_row = sample_losses(extra_output, *labels) - sample_losses(plain, *labels)
+    assert torch.allclose(per_row, torch.tensor([0.0, 25.0]))
 
 
 def test_the_optimizer_covers_every_parameter_once_and_speeds_up_the_wifi_locator():
@@ -184,19 +195,28 @@ def test_a_short_centralized_fit_beats_the_per_scene_mean(profile):
     assert scores["pa_mpjpe_mm"] < metrics.pa_mpjpe_mm(placed, test.pose)
 
 
-def test_the_absolute_head_is_fitted_on_the_rows_another_path_locates():
-    zeros = {"pose": torch.zeros(2, 17, 3), "location": torch.zeros(2, 2)}
-    logits = torch.zeros(2, 4)
-    plain = ModelOutput(**zeros, action_logits=logits)
-    with_head = ModelOutput(
-        **zeros,
-        action_logits=logits,
-        absolute_location=torch.tensor([[6.0, 8.0], [1.0, 0.0]]),
-        absolute_rows=torch.tensor([True, False]),
-    )
-    labels = (torch.zeros(2, 17, 3), torch.zeros(2, 2), torch.zeros(2, dtype=torch.long))
-    # Row 0's head misses by 10 m: 100 m^2 over the batch of 2; row 1 is not a located row.
-    extra = task_loss(with_head, *labels) - task_loss(plain, *labels)
-    assert math.isclose(float(extra), 50.0, rel_tol=1e-6)
-    per_row = sample_losses(with_head, *labels) - sample_losses(plain, *labels)
-    assert torch.allclose(per_row, torch.tensor([100.0, 0.0]))
+def test_label_log_prior_is_the_add_one_smoothed_share_of_labelled_rows():
+    prior = label_log_prior(torch.tensor([0, 0, 1, -1]), 3)
+    # Counts 2, 1, 0 (the unlabelled row skipped), plus one each, over 3 + 3.
+    assert torch.allclose(prior, torch.log(torch.tensor([3.0, 2.0, 1.0]) / 6.0))
+
+
+@pytest.mark.parametrize("adjust", [False, True])
+def test_logit_adjustment_fits_the_label_balanced_posterior(adjust):
+    # Uninformative features: one free logit vector for every row; labels 3:1 skewed.
+    action = torch.tensor([0, 0, 0, 1] * 8)
+    log_prior = label_log_prior(action, 2) if adjust else None
+    logits = torch.zeros(2, requires_grad=True)
+    optimizer = torch.optim.Adam([logits], lr=0.05)
+    zeros = {"pose": torch.zeros(32, 17, 3), "location": torch.zeros(32, 2)}
+    for _ in range(400):
+        out = ModelOutput(**zeros, action_logits=logits.expand(32, 2))
+        loss = task_loss(out, zeros["pose"], zeros["location"], action, log_prior=log_prior)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    p = torch.softmax(logits.detach(), -1)
+    if adjust:  # the prior is in the loss, so the logits carry none of it
+        assert abs(float(p[0]) - 0.5) < 0.02
+    else:  # the skew itself, pulled a little towards uniform by label smoothing
+        assert 0.70 < float(p[0]) < 0.76

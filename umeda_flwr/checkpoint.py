@@ -31,7 +31,7 @@ from flwr.app import ArrayRecord, MetricRecord
 from flwr.common import log
 from flwr.serverapp.strategy import Strategy
 
-from umeda_flwr.config import CHECKPOINT_FILE, ConfigError, UmedaConfig
+from umeda_flwr.config import CHECKPOINT_FILE, PREDATING_VALUES, ConfigError, UmedaConfig
 from umeda_flwr.messages import PRIOR_RELEASES
 from umeda_flwr.results import jsonable
 
@@ -131,8 +131,9 @@ def load_checkpoint(path: Path) -> Checkpoint:
 def check_resumable(checkpoint: Checkpoint, cfg: UmedaConfig) -> None:
     """ConfigError unless ``cfg`` continues the checkpoint's run (same settings, more rounds)."""
     now = cfg.to_run_config()
-    # A key added to the code after the checkpoint was written had its default then.
-    old = {**UmedaConfig().to_run_config(), **checkpoint.config}
+    # A key added to the code after the checkpoint was written had its default then, or the
+    # value that reproduces the code of then where the new default changed the computation.
+    old = {**UmedaConfig().to_run_config(), **PREDATING_VALUES, **checkpoint.config}
     changed = [
         f"{key}: {old.get(key)!r} -> {now.get(key)!r}"
         for key in sorted(set(now) | set(old))

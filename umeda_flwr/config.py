@@ -283,6 +283,15 @@ class ModelConfig:
         return self.d_model // self.heads
 
 
+# Keys added with a default that changed what a run computes: a run (or checkpoint) saved
+# before the key existed ran with this value, not with the new default. Reusing a stored run
+# (umeda_flwr/experiment) and resuming a checkpoint read a missing key as this value.
+PREDATING_VALUES: dict[str, Any] = {
+    "aggregation.locator-momentum": 0.0,
+    "logit-adjustment": False,
+}
+
+
 @dataclass(frozen=True)
 class AggregationConfig:
     """How UmedaStrategy aggregates (run-config prefix ``aggregation.``).
@@ -536,6 +545,7 @@ class UmedaConfig:
     locator_lr_schedule: str = "cosine"
     weight_decay: float = 1e-4
     single_view: float = 0.0
+    logit_adjustment: bool = True
     seed: int = 0
     output_dir: str = "outputs"
     run_name: str = ""

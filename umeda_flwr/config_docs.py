@@ -60,6 +60,10 @@ KEY_HELP: dict[str, str] = {
         "probability that a multi-sensor training sample is shown through one of its streams "
         "only (modality dropout)"
     ),
+    "logit-adjustment": (
+        "add the log of a client's own label shares to the action logits in its loss "
+        "(balanced softmax), against label skew; see [model.md](model.md)"
+    ),
     "seed": "model init, data, sampling",
     "output-dir": "results folder",
     "run-name": "name of the run folder; empty = date-time-strategy",

@@ -73,12 +73,23 @@ def to_tensors(data: SensingData, device: str | torch.device = "cpu") -> TensorD
     )
 
 
-def task_loss(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) -> Tensor:
+def task_loss(
+    out: ModelOutput,
+    pose: Tensor,
+    location: Tensor,
+    action: Tensor,
+    *,
+    log_prior: Tensor | None = None,
+) -> Tensor:
     """Joint loss of the three tasks: location, root-relative pose, action (see module doc).
 
     The absolute pose is the relative pose placed at the location, so the two regression
-    terms together bound the absolute joint error.
+    terms together bound the absolute joint error. ``log_prior`` ``(C,)``, the log of the
+    client's own label shares (:func:`label_log_prior`), is added to the action logits in
+    the cross-entropy (logit adjustment, the balanced softmax of Ren et al. 2020): the
+    logits then fit the label-balanced posterior instead of the client's skewed one.
     """
+    logits = out.action_logits if log_prior is None else out.action_logits + log_prior
     location_loss = ((out.location - location) ** 2).sum(-1).mean()
     if out.wifi_rows is not None and out.wifi_location is not None:
         # The Wi-Fi locator on the rows a cloud anchors: every sample with Wi-Fi teaches it
@@ -91,18 +102,24 @@ def task_loss(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) 
         location_loss = location_loss + (miss * out.absolute_rows).sum() / len(location)
     relative_loss = (_root_relative(out.pose, out.location) - _root_relative(pose, location)) ** 2
     if bool((action >= 0).all()):
-        action_loss = F.cross_entropy(
-            out.action_logits, action, label_smoothing=ACTION_LABEL_SMOOTHING
-        )
+        action_loss = F.cross_entropy(logits, action, label_smoothing=ACTION_LABEL_SMOOTHING)
     else:  # rows without a label (RELI11D) teach the action head nothing
-        action_loss = _action_losses(out.action_logits, action).sum() / (action >= 0).sum().clamp(
-            min=1
-        )
+        action_loss = _action_losses(logits, action).sum() / (action >= 0).sum().clamp(min=1)
     return (
         location_loss
         + RELATIVE_POSE_WEIGHT * relative_loss.sum(-1).mean()
         + ACTION_LOSS_WEIGHT * action_loss
     )
+
+
+def label_log_prior(action: Tensor, num_classes: int) -> Tensor:
+    """Log of the label shares of ``action`` ``(C,)``, add-one smoothed; unlabelled rows skip.
+
+    Smoothing keeps a class the client never saw finite (``log(1 / (n + C))``), so its
+    logit is barely pushed down and label smoothing's share of it stays a finite loss.
+    """
+    counts = torch.bincount(action[action >= 0], minlength=num_classes).to(torch.float32)
+    return torch.log((counts + 1.0) / (counts.sum() + num_classes))
 
 
 def sample_losses(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) -> Tensor:
@@ -184,10 +201,14 @@ def train_local(
     correction: dict[str, Tensor] | None = None,
     single_view: float = 0.0,
     locator_lr: float | None = None,
+    logit_adjustment: bool = False,
 ) -> TrainResult:
     """Run ``steps`` AdamW steps on mini-batches of ``data``; the model is updated in place.
 
     ``locator_lr`` is the Wi-Fi locator's lr (default ``WIFI_LOCATOR_LR_SCALE * lr``).
+
+    ``logit_adjustment`` adds the log of ``data``'s own label shares to the action logits in
+    the loss (:func:`task_loss`), against the label skew of a client's few actions.
 
     ``single_view > 0`` shows each multi-stream sample of a batch, with that probability,
     through one of its streams only (:func:`single_stream_view`), so a client with
@@ -212,6 +233,11 @@ def train_local(
     unknown = sorted(set(correction or {}) - set(named))
     if unknown:
         raise ValueError(f"correction names no parameter of the model: {unknown[:3]}")
+    log_prior = (
+        label_log_prior(data.action, model.action_head[-1].out_features)
+        if logit_adjustment
+        else None
+    )
     order = torch.randperm(len(data), generator=generator)
     cursor, losses, batches = 0, [], []
     size = min(batch_size, len(data))
@@ -224,7 +250,7 @@ def train_local(
         batch, pose, location, action = data.take(index)
         if single_view > 0:
             batch = single_stream_view(batch, single_view, generator=generator)
-        loss = task_loss(model(batch), pose, location, action)
+        loss = task_loss(model(batch), pose, location, action, log_prior=log_prior)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         _adjust_gradients(named, anchor, proximal_mu, correction)
@@ -266,6 +292,7 @@ def client_training(
         single_view=cfg.single_view,
         proximal_mu=proximal_mu,
         correction=correction,
+        logit_adjustment=cfg.logit_adjustment,
     )
 
 

@@ -19,7 +19,7 @@ from typing import Any
 import pathspec
 import tomli_w
 
-from umeda_flwr.config import ConfigError, UmedaConfig
+from umeda_flwr.config import PREDATING_VALUES, ConfigError, UmedaConfig
 from umeda_flwr.deploy.processes import free_port, stop_processes_mentioning
 from umeda_flwr.experiment.analysis import (
     global_metrics,
@@ -94,8 +94,9 @@ def find_reusable(out: Path, config: Mapping[str, Any], supernodes: int) -> Path
     """A run JSON in a sibling experiment folder of ``out`` with exactly ``config``.
 
     A key that a stored run predates counts at its default (the behaviour of the code that
-    made the run, as long as a new key's default keeps the old behaviour); a stored config
-    that no longer parses (a key since removed) matches nothing.
+    made the run), or at its :data:`PREDATING_VALUES` entry where the new default changed
+    that behaviour; a stored config that no longer parses (a key since removed) matches
+    nothing.
     """
     parent = out.resolve().parent
     if not parent.is_dir():
@@ -109,7 +110,7 @@ def find_reusable(out: Path, config: Mapping[str, Any], supernodes: int) -> Path
         except (OSError, ValueError, KeyError):
             continue
         try:
-            full = UmedaConfig.from_run_config(stored).to_run_config()
+            full = UmedaConfig.from_run_config({**PREDATING_VALUES, **stored}).to_run_config()
         except ConfigError:
             continue
         same = {k: v for k, v in full.items() if k not in LOCATION_KEYS} == {
