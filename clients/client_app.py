@@ -157,7 +157,7 @@ def _train_round(
         param.requires_grad_(name in trainable)  # the rest goes back exactly as received
     correction, control = None, None
     if scaffold:
-        correction, control = _scaffold(msg.content[SCAFFOLD_C], context, model, train_set)
+        correction, control = _scaffold(msg.content[SCAFFOLD_C], context, model, train_set, cfg)
     modalities = local.profile.sensors.modalities
     if union:
         data, modalities = _union_data(cfg, _partition(context)[1])
@@ -242,7 +242,13 @@ def _train_on_union(
     )
     batch = cfg.batch_size
     return train_pooled(
-        model, data, steps=steps, batch_size=batch, optimizer=optimizer, generator=generator
+        model,
+        data,
+        steps=steps,
+        batch_size=batch,
+        optimizer=optimizer,
+        generator=generator,
+        action_weight=cfg.action_loss_weight,
     )
 
 
@@ -261,7 +267,11 @@ def _own_model(context: Context, keep_local: bool) -> dict[str, torch.Tensor] | 
 
 
 def _scaffold(
-    server_c: ArrayRecord, context: Context, model: UmedaModel, train_set: TensorData
+    server_c: ArrayRecord,
+    context: Context,
+    model: UmedaModel,
+    train_set: TensorData,
+    cfg: UmedaConfig,
 ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """SCAFFOLD's gradient correction ``c - c_i`` and ``delta c_i``; stores the new ``c_i``.
 
@@ -273,7 +283,12 @@ def _scaffold(
     if CONTROL_RECORD in context.state.array_records:
         old = context.state[CONTROL_RECORD].to_torch_state_dict()
     correction = {k: v - old[k] if k in old else v for k, v in c.items()}
-    new = local_gradient(model, train_set)
+    new = local_gradient(
+        model,
+        train_set,
+        logit_adjustment=cfg.logit_adjustment,
+        action_weight=cfg.action_loss_weight,
+    )
     delta = {
         k: new.get(k, torch.zeros_like(c[k])) - old.get(k, torch.zeros_like(c[k]))
         for k in c

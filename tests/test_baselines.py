@@ -217,11 +217,16 @@ def _data(n=24, seed=0):
 def test_scaffold_client_correction_and_delta_c_by_hand():
     cfg, data = _data()
     model = build_model(cfg.model, num_actions=12, seed=0)
-    grads = local_gradient(model, data)
+    # c_i is the gradient of the loss the client trains: its logit adjustment and weights.
+    assert cfg.logit_adjustment and cfg.action_loss_weight != 1.0
+    grads = local_gradient(model, data, logit_adjustment=True, action_weight=cfg.action_loss_weight)
+    assert not torch.allclose(
+        grads["action_head.2.bias"], local_gradient(model, data)["action_head.2.bias"]
+    )
     c = {k: torch.full_like(p, 0.25) for k, p in model.named_parameters()}
     context = _context()
     # Round 1: no c_i yet, so the correction is c and delta c_i = grad.
-    correction, delta = _scaffold(ArrayRecord(c), context, model, data)
+    correction, delta = _scaffold(ArrayRecord(c), context, model, data, cfg)
     for k in c:
         torch.testing.assert_close(correction[k], c[k])
     for k in grads:
@@ -229,7 +234,7 @@ def test_scaffold_client_correction_and_delta_c_by_hand():
     stored = context.state[CONTROL_RECORD].to_torch_state_dict()
     assert set(stored) == set(grads)
     # Round 2 (same model): correction c - c_i, delta c_i = grad - c_i = 0.
-    correction, delta = _scaffold(ArrayRecord(c), context, model, data)
+    correction, delta = _scaffold(ArrayRecord(c), context, model, data, cfg)
     for k in grads:
         torch.testing.assert_close(correction[k], c[k] - grads[k])
         torch.testing.assert_close(delta[k], torch.zeros_like(grads[k]), atol=1e-6, rtol=0)

@@ -54,6 +54,7 @@ def test_overrides_are_typed():
         ("local-steps", 2.5, "local-steps"),
         ("fraction-train", 0.0, "fraction-train"),
         ("aggregation.locator-momentum", 1.0, "aggregation.locator-momentum"),
+        ("action-loss-weight", 0.0, "action-loss-weight"),
         ("aggregation.locator-momentum", -0.1, "aggregation.locator-momentum"),
         ("no-such-key", 1, "no-such-key"),
     ],

@@ -289,6 +289,7 @@ class ModelConfig:
 PREDATING_VALUES: dict[str, Any] = {
     "aggregation.locator-momentum": 0.0,
     "logit-adjustment": False,
+    "action-loss-weight": 1.0,
 }
 
 
@@ -538,7 +539,7 @@ class UmedaConfig:
     fraction_evaluate: float = 1.0
     evaluate_every: int = 5
     min_available_nodes: int = 2
-    local_steps: int = 30
+    local_steps: int = 33
     batch_size: int = 32
     lr: float = 1e-3
     lr_schedule: str = "late-cosine"
@@ -546,6 +547,7 @@ class UmedaConfig:
     weight_decay: float = 1e-4
     single_view: float = 0.0
     logit_adjustment: bool = True
+    action_loss_weight: float = 2.0
     seed: int = 0
     output_dir: str = "outputs"
     run_name: str = ""
@@ -590,6 +592,11 @@ class UmedaConfig:
         )
         _check(self.weight_decay >= 0.0, "weight-decay", "must be >= 0")
         _check(0.0 <= self.single_view <= 1.0, "single-view", "must be in [0, 1]")
+        _check(
+            self.action_loss_weight > 0.0,
+            "action-loss-weight",
+            f"must be > 0, got {self.action_loss_weight}",
+        )
         _check(self.seed >= 0, "seed", "must be >= 0")
         _check(
             self.snapshot_every >= 0,

@@ -64,6 +64,10 @@ KEY_HELP: dict[str, str] = {
         "add the log of a client's own label shares to the action logits in its loss "
         "(balanced softmax), against label skew; see [model.md](model.md)"
     ),
+    "action-loss-weight": (
+        "weight of the action cross-entropy in the clients' loss (root-relative pose 100, "
+        "location 1)"
+    ),
     "seed": "model init, data, sampling",
     "output-dir": "results folder",
     "run-name": "name of the run folder; empty = date-time-strategy",

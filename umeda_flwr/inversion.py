@@ -38,7 +38,7 @@ from torch.func import functional_call
 
 from umeda_flwr.nn.attention import twice_differentiable
 from umeda_flwr.nn.model import SensorBatch, UmedaModel
-from umeda_flwr.training import task_loss
+from umeda_flwr.training import ACTION_LOSS_WEIGHT, task_loss
 
 T = TypeVar("T")
 # AdamW's constants in torch.optim.AdamW's defaults, as the clients train with them.
@@ -98,6 +98,7 @@ def unrolled_update(
     weight_decay: float,
     create_graph: bool = True,
     optimizer: str = "adamw",
+    action_weight: float = ACTION_LOSS_WEIGHT,
 ) -> dict[str, Tensor]:
     """``params - start`` after one AdamW step per batch of ``batches``, from ``start``.
 
@@ -120,7 +121,7 @@ def unrolled_update(
     for step, (batch, pose, location, action) in enumerate(batches, start=1):
         with twice_differentiable():
             out = functional_call(model, params, (batch,), strict=False)
-        loss = task_loss(out, pose, location, action)
+        loss = task_loss(out, pose, location, action, action_weight=action_weight)
         grads = torch.autograd.grad(
             loss, list(params.values()), create_graph=create_graph, allow_unused=True
         )
@@ -177,6 +178,7 @@ def invert_update(
     tv: float = 1e-2,
     surrogate: str = "sgd",
     generator: torch.Generator,
+    action_weight: float = ACTION_LOSS_WEIGHT,
 ) -> Inversion:
     """The dummy frames whose unrolled training best reproduces ``update``.
 
@@ -213,6 +215,7 @@ def invert_update(
             locator_lr=locator_lr,
             weight_decay=weight_decay,
             optimizer=surrogate,
+            action_weight=action_weight,
         )
 
     def image_prior(dummy: DummyFrames) -> Tensor:

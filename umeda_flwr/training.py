@@ -24,6 +24,7 @@ from umeda_flwr.seeds import derived_generator
 # joint errors are a few cm, a point cloud's location offset too. Without the weights the
 # cross-entropy dominates the shared encoder and overfits, and posture is never learned.
 RELATIVE_POSE_WEIGHT = 100.0
+# The action term's weight where no run config gives one (the run's is `action-loss-weight`).
 ACTION_LOSS_WEIGHT = 1.0
 # The action head fits a client's few subjects (train top-1 far above test): smoothing the
 # targets by this much helped every profile a little in the harness (docs/model.md, row t).
@@ -80,6 +81,7 @@ def task_loss(
     action: Tensor,
     *,
     log_prior: Tensor | None = None,
+    action_weight: float = ACTION_LOSS_WEIGHT,
 ) -> Tensor:
     """Joint loss of the three tasks: location, root-relative pose, action (see module doc).
 
@@ -88,6 +90,7 @@ def task_loss(
     client's own label shares (:func:`label_log_prior`), is added to the action logits in
     the cross-entropy (logit adjustment, the balanced softmax of Ren et al. 2020): the
     logits then fit the label-balanced posterior instead of the client's skewed one.
+    ``action_weight`` weighs the cross-entropy (the run's ``action-loss-weight``).
     """
     logits = out.action_logits if log_prior is None else out.action_logits + log_prior
     location_loss = ((out.location - location) ** 2).sum(-1).mean()
@@ -108,7 +111,7 @@ def task_loss(
     return (
         location_loss
         + RELATIVE_POSE_WEIGHT * relative_loss.sum(-1).mean()
-        + ACTION_LOSS_WEIGHT * action_loss
+        + action_weight * action_loss
     )
 
 
@@ -202,6 +205,7 @@ def train_local(
     single_view: float = 0.0,
     locator_lr: float | None = None,
     logit_adjustment: bool = False,
+    action_weight: float = ACTION_LOSS_WEIGHT,
 ) -> TrainResult:
     """Run ``steps`` AdamW steps on mini-batches of ``data``; the model is updated in place.
 
@@ -250,7 +254,9 @@ def train_local(
         batch, pose, location, action = data.take(index)
         if single_view > 0:
             batch = single_stream_view(batch, single_view, generator=generator)
-        loss = task_loss(model(batch), pose, location, action, log_prior=log_prior)
+        loss = task_loss(
+            model(batch), pose, location, action, log_prior=log_prior, action_weight=action_weight
+        )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         _adjust_gradients(named, anchor, proximal_mu, correction)
@@ -293,6 +299,7 @@ def client_training(
         proximal_mu=proximal_mu,
         correction=correction,
         logit_adjustment=cfg.logit_adjustment,
+        action_weight=cfg.action_loss_weight,
     )
 
 
@@ -314,22 +321,36 @@ def _adjust_gradients(
 
 
 def local_gradient(
-    model: UmedaModel, data: TensorData, *, batch_size: int = 256
+    model: UmedaModel,
+    data: TensorData,
+    *,
+    batch_size: int = 256,
+    logit_adjustment: bool = False,
+    action_weight: float = ACTION_LOSS_WEIGHT,
 ) -> dict[str, Tensor]:
     """Mean gradient of the task loss over all of ``data`` at the current weights.
 
-    SCAFFOLD's option-I control variate ``c_i = grad f_i(x)``; parameters the data never
-    reaches (a modality the client lacks) are absent from the result. The model's weights
-    are not changed.
+    SCAFFOLD's option-I control variate ``c_i = grad f_i(x)`` of the loss the client trains
+    (:func:`train_local`'s ``logit_adjustment`` and ``action_weight``); parameters the data
+    never reaches (a modality the client lacks) are absent from the result. The model's
+    weights are not changed.
     """
     if len(data) == 0:
         raise ValueError("cannot take a gradient on an empty dataset")
+    log_prior = (
+        label_log_prior(data.action, model.action_head[-1].out_features)
+        if logit_adjustment
+        else None
+    )
     model.train()
     model.zero_grad(set_to_none=True)
     for start in range(0, len(data), batch_size):
         index = torch.arange(start, min(start + batch_size, len(data)))
         batch, pose, location, action = data.take(index)
-        loss = task_loss(model(batch), pose, location, action) * (len(index) / len(data))
+        out = model(batch)
+        loss = task_loss(
+            out, pose, location, action, log_prior=log_prior, action_weight=action_weight
+        ) * (len(index) / len(data))
         loss.backward()
     grads = {k: p.grad.detach().clone() for k, p in model.named_parameters() if p.grad is not None}
     model.zero_grad(set_to_none=True)
@@ -344,8 +365,11 @@ def train_pooled(
     batch_size: int,
     optimizer: torch.optim.Optimizer,
     generator: torch.Generator,
+    action_weight: float = ACTION_LOSS_WEIGHT,
 ) -> TrainResult:
     """Centralized training on the union of ``datasets`` (the oracle baseline).
+
+    The union's actions are close to balanced, so it takes no logit adjustment.
 
     Each step draws one dataset with probability proportional to its size and a batch
     from it (datasets differ in sensors, so a batch never mixes them), which samples the
@@ -361,7 +385,7 @@ def train_pooled(
         size = min(batch_size, len(data))
         index = torch.randperm(len(data), generator=generator)[:size]
         batch, pose, location, action = data.take(index)
-        loss = task_loss(model(batch), pose, location, action)
+        loss = task_loss(model(batch), pose, location, action, action_weight=action_weight)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -134,6 +134,7 @@ def inversion_of_run(
         lr=cfg.round_lr(server_round),
         locator_lr=cfg.locator_lr(server_round),
         weight_decay=cfg.weight_decay,
+        action_weight=cfg.action_loss_weight,
         iterations=iterations,
         surrogate=surrogate,
         generator=generator,
