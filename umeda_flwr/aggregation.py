@@ -13,7 +13,7 @@
   the consensus is the example-weighted mean of the states ("top-r-mean": the paper's
   Table a_agg row that keeps Diff-GNO's projection and drops its diffusion).
 - :class:`ServerMomentum`: FedAvgM's heavy-ball step on a few keys (the Wi-Fi locator's:
-  docs/model.md, "Server momentum on the Wi-Fi locator").
+  docs/model.md, row u of "The last gaps of the Quickstart").
 """
 
 from __future__ import annotations

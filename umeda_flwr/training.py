@@ -125,6 +125,11 @@ def label_log_prior(action: Tensor, num_classes: int) -> Tensor:
     return torch.log((counts + 1.0) / (counts.sum() + num_classes))
 
 
+def _own_log_prior(model: UmedaModel, data: TensorData) -> Tensor:
+    """:func:`label_log_prior` of ``data``'s actions over ``model``'s action classes."""
+    return label_log_prior(data.action, model.action_head[-1].out_features)
+
+
 def sample_losses(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) -> Tensor:
     """:func:`task_loss` of each row on its own, ``(B,)``; their mean is ``task_loss``.
 
@@ -237,11 +242,7 @@ def train_local(
     unknown = sorted(set(correction or {}) - set(named))
     if unknown:
         raise ValueError(f"correction names no parameter of the model: {unknown[:3]}")
-    log_prior = (
-        label_log_prior(data.action, model.action_head[-1].out_features)
-        if logit_adjustment
-        else None
-    )
+    log_prior = _own_log_prior(model, data) if logit_adjustment else None
     order = torch.randperm(len(data), generator=generator)
     cursor, losses, batches = 0, [], []
     size = min(batch_size, len(data))
@@ -337,11 +338,7 @@ def local_gradient(
     """
     if len(data) == 0:
         raise ValueError("cannot take a gradient on an empty dataset")
-    log_prior = (
-        label_log_prior(data.action, model.action_head[-1].out_features)
-        if logit_adjustment
-        else None
-    )
+    log_prior = _own_log_prior(model, data) if logit_adjustment else None
     model.train()
     model.zero_grad(set_to_none=True)
     for start in range(0, len(data), batch_size):
