@@ -9,7 +9,7 @@ Flower's own.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from logging import INFO, WARNING
+from logging import INFO
 from typing import Any
 
 import numpy as np
@@ -113,16 +113,10 @@ class UmedaStrategy(FedAvg):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`state_dict` returned."""
         self.aggregator.load_state_dict(state["diffgno"])
-        if self.momentum is None:
-            return
-        if "momentum" in state:
+        if self.momentum is not None:
+            # A checkpoint from before the key cannot get here: check_resumable refuses it
+            # at a non-zero momentum (config.PREDATING_VALUES).
             self.momentum.load_state_dict(state["momentum"])
-        else:
-            log(
-                WARNING,
-                "Resume: the checkpoint holds no server momentum (it was saved without "
-                "aggregation.locator-momentum); its velocity restarts from zero",
-            )
 
     def summary(self) -> None:
         """Log the strategy's settings, Flower style."""

@@ -131,7 +131,10 @@ def _own_log_prior(model: UmedaModel, data: TensorData) -> Tensor:
 
 
 def sample_losses(out: ModelOutput, pose: Tensor, location: Tensor, action: Tensor) -> Tensor:
-    """:func:`task_loss` of each row on its own, ``(B,)``; their mean is ``task_loss``.
+    """:func:`task_loss` of each row on its own, ``(B,)``, at task_loss's defaults.
+
+    Their mean is ``task_loss`` with no label prior and action weight
+    :data:`ACTION_LOSS_WEIGHT`.
 
     What a loss-threshold membership attack reads (``umeda_flwr.membership``).
     """
