@@ -1,5 +1,7 @@
 """The simulated federation: client identities, Dirichlet skew, purity, the global set."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -11,6 +13,7 @@ from umeda_flwr.data.partition import (
     PROFILES,
     action_partition,
     client_profile,
+    dirichlet_rows,
     load_client_data,
     load_global_test,
 )
@@ -43,6 +46,55 @@ def test_dirichlet_alpha_controls_label_skew():
         return np.abs(hist - 1.0 / len(ACTIONS)).sum(axis=1).mean()
 
     assert skew(0.1) > 2 * skew(100.0)
+
+
+def _flwr_dirichlet_rows(labels, parts, *, alpha, min_size, seed):
+    """The reference: flwr_datasets' own DirichletPartitioner on a Dataset of the labels."""
+    from datasets import Dataset
+    from flwr_datasets.partitioner import DirichletPartitioner
+
+    partitioner = DirichletPartitioner(
+        num_partitions=parts,
+        partition_by="action",
+        alpha=alpha,
+        min_partition_size=min_size,
+        self_balancing=True,
+        seed=seed,
+    )
+    partitioner.dataset = Dataset.from_dict({"action": labels, "row": np.arange(len(labels))})
+    return [np.asarray(partitioner.load_partition(k)["row"]) for k in range(parts)]
+
+
+@pytest.mark.parametrize(
+    ("rows", "parts", "alpha", "min_size", "seed", "classes"),
+    [
+        (7680, 12, 1.0, 160, 0, 27),  # the default federation's pool
+        (1200, 8, 0.1, 2, 5, 27),  # strong skew
+        (600, 6, 100.0, 25, 3, 5),
+        (300, 4, 0.5, 50, 1, 3),  # a minimum that takes three draws
+        (600, 6, 1.0, 80, 3, 6),  # three draws too
+        (97, 5, 2.0, 1, 11, 10),
+    ],
+)
+def test_dirichlet_rows_is_the_flwr_datasets_split(rows, parts, alpha, min_size, seed, classes):
+    labels = np.random.default_rng(seed).integers(0, classes, size=rows)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # both warn on a repeated draw, in their own words
+        ours = dirichlet_rows(labels, parts, alpha=alpha, min_size=min_size, seed=seed)
+        reference = _flwr_dirichlet_rows(labels, parts, alpha=alpha, min_size=min_size, seed=seed)
+    assert len(ours) == parts
+    for mine, theirs in zip(ours, reference, strict=True):
+        np.testing.assert_array_equal(mine, theirs)
+
+
+def test_dirichlet_rows_says_when_no_split_meets_the_minimum():
+    labels = np.zeros(40, dtype=np.int64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(ValueError, match="at least 10 rows after 11 draws"):
+            dirichlet_rows(labels, 4, alpha=0.01, min_size=10, seed=0)
+    with pytest.raises(ValueError, match="into 41 partitions"):
+        dirichlet_rows(labels, 41, alpha=1.0, min_size=1, seed=0)
 
 
 def test_partitions_cover_the_pool_without_overlap():

@@ -8,7 +8,7 @@ Heterogeneity follows the paper's setup (Sec. Experimental Setup):
 - domain shift: consecutive groups of clients sit in different scenes, cycling over
   ``data.scenes`` (all four rooms E01..E04 by default);
 - label skew: actions are split over clients by a Dirichlet(alpha) partition
-  (``flwr_datasets``' :class:`DirichletPartitioner`) of a shared label pool.
+  (the split of ``flwr_datasets``' :class:`DirichletPartitioner`) of a shared label pool.
 
 A client's data is a pure function of ``(seed, partition_id, num_partitions, config)``.
 The global held-out set (server-side evaluation) has subjects no client has, every
@@ -18,6 +18,7 @@ on some rooms is scored on an unseen one by ``umeda evaluate --scenes``.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -45,6 +46,8 @@ SUBJECTS_PER_CLIENT = 2
 GLOBAL_TEST_SUBJECT_BASE = 100_000
 # Independent random streams derived from the run seed.
 _POOL_STREAM, _CLIENT_STREAM, _GLOBAL_STREAM = 11, 23, 37
+# Draws a Dirichlet split repeats after the first, as flwr_datasets' partitioner does.
+_DIRICHLET_TRIES = 10
 
 
 @dataclass(frozen=True)
@@ -112,25 +115,50 @@ def dirichlet_rows(
 ) -> list[np.ndarray]:
     """Rows of ``labels`` in each of ``parts`` partitions, a Dirichlet(``alpha``) label skew.
 
-    flwr_datasets' ``DirichletPartitioner`` (self-balancing, at least ``min_size`` rows
-    each), in the order it lists each partition's rows; the simulator and MM-Fi both use it.
+    The split of flwr_datasets' ``DirichletPartitioner`` (self-balancing, shuffled, at least
+    ``min_size`` rows each, its seed), row for row and in its order: each class's rows are
+    cut by proportions drawn from Dirichlet(``alpha``), a partition already above the mean
+    size getting none of a class, and the draw is repeated (up to 10 times) while some
+    partition is below ``min_size``. Computed here on the labels alone, because importing
+    ``flwr_datasets`` and ``datasets`` and building a ``Dataset`` cost every process about
+    5 s (docs/architecture.md); ``tests/test_partition.py`` checks the two agree.
+    The simulator and MM-Fi both use it.
     """
-    # Imported here: `datasets` is slow to import and only partitioning needs it.
-    from datasets import Dataset
-    from flwr_datasets.partitioner import DirichletPartitioner
-
-    partitioner = DirichletPartitioner(
-        num_partitions=parts,
-        partition_by="action",
-        alpha=alpha,
-        min_partition_size=min_size,
-        self_balancing=True,
-        seed=seed,
-    )
-    partitioner.dataset = Dataset.from_dict(
-        {"action": np.asarray(labels, dtype=np.int64), "row": np.arange(len(labels))}
-    )
-    return [np.asarray(partitioner.load_partition(k)["row"], dtype=np.int64) for k in range(parts)]
+    labels = np.asarray(labels)
+    if not 0 < parts <= len(labels):
+        raise ValueError(f"cannot split {len(labels)} rows into {parts} partitions")
+    if not alpha > 0:
+        raise ValueError(f"the Dirichlet alpha must be > 0, got {alpha}")
+    rng = np.random.default_rng(seed)
+    concentration = np.full(parts, float(alpha))
+    mean_size = len(labels) / parts
+    classes = [np.flatnonzero(labels == k) for k in np.unique(labels)]
+    for attempt in range(_DIRICHLET_TRIES + 1):
+        rows: list[list[int]] = [[] for _ in range(parts)]
+        for members in classes:
+            share = rng.dirichlet(concentration)
+            share[[len(r) > mean_size for r in rows]] = 0.0
+            # Python's sum and a division per entry, as the partitioner normalizes.
+            total = sum(share.tolist())
+            cuts = (np.cumsum([p / total for p in share.tolist()]) * len(members)).astype(int)
+            for r, piece in zip(rows, np.split(members, cuts[:-1]), strict=True):
+                r.extend(piece.tolist())
+        if min(len(r) for r in rows) >= min_size:
+            break
+        if attempt == _DIRICHLET_TRIES:
+            raise ValueError(
+                f"no Dirichlet({alpha}) split of {len(labels)} rows gives each of {parts} "
+                f"partitions at least {min_size} rows after {_DIRICHLET_TRIES + 1} draws; "
+                "raise the alpha or lower the minimum size"
+            )
+        warnings.warn(
+            f"a Dirichlet({alpha}) split left a partition below {min_size} rows "
+            f"(draw {attempt + 1}); drawing again",
+            stacklevel=2,
+        )
+    for r in rows:
+        rng.shuffle(r)
+    return [np.asarray(r, dtype=np.int64) for r in rows]
 
 
 def load_client_data(
