@@ -161,8 +161,29 @@ def test_point_tokens_ignore_point_order_and_points_outside_the_roi():
         far = torch.cat([points, torch.tensor([[[ROI_RADIUS_M + 0.5, 0.0, 0.5]]] * 2)], dim=1)
         c, mc = tokenizer(far, torch.ones(2, 13, dtype=torch.bool), centre)
     assert torch.allclose(a, b, atol=1e-6) and torch.equal(ma, mb)
-    # The far point drops out; the 12 others fill the same three groups of four.
-    assert torch.allclose(c[:, :3], a, atol=1e-6) and not mc[:, 3].any()
+    # The far point drops out; the 12 others fill the same three groups of four, and the
+    # fourth group, empty in every sample, is not a token.
+    assert torch.allclose(c, a, atol=1e-6) and torch.equal(mc, ma) and mc.shape == (2, 3)
+
+
+def test_point_tokens_end_at_the_last_group_some_sample_fills():
+    tokenizer = PointTokenizer(16, modality="lidar", group=2).eval()
+    points = torch.rand(3, 10, 3, generator=torch.Generator().manual_seed(2))
+    mask = torch.zeros(3, 10, dtype=torch.bool)
+    mask[0, :3], mask[1, 4:9] = True, True  # 3 and 5 real points; sample 2 has none
+    with torch.no_grad():
+        tokens, token_mask = tokenizer(points, mask, torch.zeros(3, 2))
+        alone = [tokenizer(points[i : i + 1], mask[i : i + 1], torch.zeros(1, 2)) for i in (0, 1)]
+        empty, empty_mask = tokenizer(points[2:], mask[2:], torch.zeros(1, 2))
+    # Five points fill three groups of two: the batch has three tokens of the five slots.
+    assert token_mask.tolist() == [[True, True, False], [True, True, True], [False] * 3]
+    for i, (t, m) in enumerate(alone):
+        width = m.shape[1]
+        assert torch.equal(m[0], token_mask[i, :width])
+        assert torch.allclose(t[0], tokens[i, :width], atol=1e-6)
+        assert not tokens[i, width:].any()
+    assert not tokens[2].any()
+    assert empty.shape == (1, 1, 16) and not empty_mask.any() and not empty.any()
 
 
 def test_point_groups_are_height_slices():
@@ -180,6 +201,31 @@ def test_point_groups_are_height_slices():
     order = z.argsort()
     expected = torch.stack([features[order[i : i + 2]].amax(0) for i in (0, 2, 4)])
     assert torch.allclose(pooled["x"][0], expected, atol=1e-6)
+
+
+def test_point_tokens_cap_a_dense_cloud_with_fatter_slices():
+    tokenizer = PointTokenizer(8, modality="lidar", group=2, max_tokens=4).eval()
+    assert [tokenizer.group_size(p) for p in (6, 8, 9, 20, 21)] == [2, 2, 3, 5, 6]
+    z = torch.linspace(0.1, 1.7, 20)[torch.randperm(20, generator=torch.Generator().manual_seed(0))]
+    points = torch.stack([torch.zeros(20), torch.zeros(20), z], dim=-1).unsqueeze(0)
+    pooled = {}
+    handle = tokenizer.pool_proj.register_forward_hook(
+        lambda m, args, out: pooled.update(x=args[0])
+    )
+    with torch.no_grad():
+        tokens, mask = tokenizer(points, torch.ones(1, 20, dtype=torch.bool), torch.zeros(1, 2))
+        dense = pooled.pop("x")[0]
+        sparse, sparse_mask = tokenizer(points[:, :6], torch.ones(1, 6, dtype=torch.bool))
+        features = tokenizer.mlp(points / tokenizer.scale)[0]
+    handle.remove()
+    assert tokens.shape == (1, 4, 8) and mask.all()
+    assert sparse.shape == (1, 3, 8) and sparse_mask.all()  # under the cap: groups of 2
+    # Four height slices of five points each, max-pooled.
+    order = z.argsort()
+    expected = torch.stack([features[order[i : i + 5]].amax(0) for i in range(0, 20, 5)])
+    assert torch.allclose(dense, expected, atol=1e-6)
+    with pytest.raises(ValueError, match="max_tokens"):
+        PointTokenizer(8, modality="lidar", max_tokens=-1)
 
 
 def test_wifi_frame_maps_to_the_scene():

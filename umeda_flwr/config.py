@@ -239,6 +239,7 @@ class ModelConfig:
     rank: int = 0
     feature_redraw: str = "fixed"
     point_group: int = 8
+    point_tokens: int = 0
 
     def __post_init__(self) -> None:
         _check(self.d_model >= 8, "model.d-model", "must be >= 8")
@@ -271,6 +272,7 @@ class ModelConfig:
                 f"gate 'rank' needs 1 <= rank <= head width {head_dim}, got {self.rank}",
             )
         _check(self.point_group >= 1, "model.point-group", "must be >= 1")
+        _check(self.point_tokens >= 0, "model.point-tokens", "must be >= 0 (0 = no cap)")
         _check(
             self.feature_redraw in FEATURE_REDRAW,
             "model.feature-redraw",

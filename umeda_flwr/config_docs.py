@@ -155,6 +155,9 @@ KEY_HELP: dict[str, str] = {
     "model.point-group": (
         "points of one height slice max-pooled into one token (1 = a token per point)"
     ),
+    "model.point-tokens": (
+        "at most this many tokens a cloud (fatter slices of a denser one; 0 = no cap)"
+    ),
     # aggregation.
     "aggregation.kernel": (
         "kernel blocks by `diffgno`, `top-r-mean` (the weighted mean of the top-r spectral "

@@ -130,7 +130,10 @@ class UmedaModel(nn.Module):
         d = cfg.d_model
         self.cfg = cfg
         self.tokenizers = nn.ModuleDict(
-            {m: build_tokenizer(m, d, point_group=cfg.point_group) for m in MODALITIES}
+            {
+                m: build_tokenizer(m, d, point_group=cfg.point_group, point_tokens=cfg.point_tokens)
+                for m in MODALITIES
+            }
         )
         self.modality_embedding = nn.ParameterDict(
             {m: nn.Parameter(0.02 * torch.randn(d)) for m in MODALITIES}

@@ -122,14 +122,20 @@ class PointTokenizer(nn.Module):
     max-pooled (a group is an unordered set). The weights do not depend on the number of
     points: a 64-point and a 512-point LiDAR share them, and the token count follows the
     client's resolution (8 vs 64 tokens at ``group=8``). ``group=1`` is one token per point.
+    ``max_tokens`` caps the token count of a cloud (0: no cap): a cloud of ``P`` points is
+    then cut into groups of ``max(group, ceil(P / max_tokens))`` points, fatter slices of a
+    dense cloud, so the encoder's cost stops growing with the resolution.
     """
 
-    def __init__(self, d_model: int, *, modality: str, group: int = 8) -> None:
+    def __init__(self, d_model: int, *, modality: str, group: int = 8, max_tokens: int = 0) -> None:
         super().__init__()
         if group < 1:
             raise ValueError(f"point group size must be >= 1, got {group}")
+        if max_tokens < 0:
+            raise ValueError(f"max_tokens must be >= 0 (0 = no cap), got {max_tokens}")
         channels = POINT_CHANNELS[modality]
         self.group = group
+        self.max_tokens = max_tokens
         self.register_buffer(
             "scale", torch.tensor(_POINT_SCALE[modality], dtype=torch.float32), persistent=False
         )
@@ -138,10 +144,20 @@ class PointTokenizer(nn.Module):
         )
         self.pool_proj = nn.Linear(d_model, d_model)
 
+    def group_size(self, num_points: int) -> int:
+        """Points per token for a cloud of ``num_points`` (padded) points."""
+        if self.max_tokens and num_points > self.group * self.max_tokens:
+            return -(-num_points // self.max_tokens)
+        return self.group
+
     def forward(
         self, points: Tensor, mask: Tensor, centre: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
-        """Return tokens ``(B, ceil(P / group), d)`` (zero for empty groups) and their mask.
+        """Return tokens ``(B, T, d)`` (zero for empty groups) and their mask ``(B, T)``.
+
+        Group ``j`` is the ``j``-th height slice of ``g`` points, ``g`` :meth:`group_size`
+        of ``P``; ``T <= ceil(P / g)`` ends at the last group that some sample of the batch
+        fills (at least one token, masked if no sample has a point).
 
         ``centre`` ``(B, 2)`` is the person's ground-plane position; by default the median
         of this cloud's own points.
@@ -156,20 +172,30 @@ class PointTokenizer(nn.Module):
         order = height.argsort(dim=1)
         local = local.gather(1, order.unsqueeze(-1).expand_as(local))
         mask = mask.gather(1, order)
-        g = self.group
-        pad = (-p) % g
-        if pad:
-            local = torch.cat([local, local.new_zeros(b, pad, local.shape[-1])], dim=1)
-            mask = torch.cat([mask, mask.new_zeros(b, pad)], dim=1)
-        features = self.mlp(local / self.scale)
-        features = features.reshape(b, -1, g, features.shape[-1])
-        point_mask = mask.reshape(b, -1, g, 1)
-        # max() (not amax) routes the gradient by index: cheaper than amax's tie-splitting
-        # backward, and the same almost surely (float features tie with probability 0).
-        pooled = torch.where(point_mask, features, float("-inf")).max(dim=2).values
-        group_mask = point_mask.any(dim=2)
-        tokens = self.pool_proj(torch.where(group_mask, pooled, 0.0))
-        group_mask = group_mask.squeeze(-1)
+        g = self.group_size(p)
+        groups = -(-p // g)
+        # Only real points run the MLP (76 % of a dense cloud's slots, 52 % of a 256-point
+        # one's, a quarter of the radar's), each max-pooled into its group's slot. The
+        # gradient of the max goes to the point that attains it, as with max() over a
+        # group (float features tie with probability 0).
+        real = mask.reshape(-1)
+        features = self.mlp(local.reshape(b * p, -1)[real] / self.scale)
+        slot = torch.arange(p, device=points.device) // g
+        slot = (slot + groups * torch.arange(b, device=points.device).unsqueeze(1)).reshape(-1)
+        slot = slot[real]
+        pooled = features.new_full((b * groups, features.shape[-1]), float("-inf"))
+        pooled = pooled.scatter_reduce(
+            0, slot.unsqueeze(-1).expand_as(features), features, reduce="amax"
+        )
+        group_mask = torch.zeros(b * groups, dtype=torch.bool, device=points.device)
+        group_mask[slot] = True
+        group_mask = group_mask.reshape(b, groups)
+        # Trailing groups that no sample of the batch fills (padding and dropped points sort
+        # last) are left out: the encoder would only mask them.
+        used = int(group_mask.any(0).nonzero().max()) + 1 if bool(group_mask.any()) else 1
+        pooled = pooled.reshape(b, groups, -1)[:, :used]
+        group_mask = group_mask[:, :used]
+        tokens = self.pool_proj(torch.where(group_mask.unsqueeze(-1), pooled, 0.0))
         return tokens * group_mask.unsqueeze(-1), group_mask
 
 
@@ -197,12 +223,16 @@ class DepthTokenizer(nn.Module):
         return self.proj(x), torch.ones(b, gh * gw, dtype=torch.bool, device=depth.device)
 
 
-def build_tokenizer(modality: str, d_model: int, *, point_group: int = 8) -> nn.Module:
+def build_tokenizer(
+    modality: str, d_model: int, *, point_group: int = 8, point_tokens: int = 0
+) -> nn.Module:
     """The tokenizer for ``modality``."""
     if modality == "wifi-csi":
         return CsiTokenizer(d_model)
     if modality in POINT_CHANNELS:
-        return PointTokenizer(d_model, modality=modality, group=point_group)
+        return PointTokenizer(
+            d_model, modality=modality, group=point_group, max_tokens=point_tokens
+        )
     if modality == "depth":
         return DepthTokenizer(d_model)
     raise ValueError(f"no tokenizer for modality {modality!r}")
