@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 from umeda_flwr.aggregation import modality_aware_average, npy_view
 from umeda_flwr.bench.timing import interleaved, peak_memory_mb
 from umeda_flwr.cli import app
+from umeda_flwr.config import ModelConfig
 
 runner = CliRunner()
 
@@ -78,6 +79,20 @@ def test_round_times_both_strategies_on_the_same_model():
     cfg = out["config"]
     assert cfg["clients"] == 3 and cfg["rank"] == 2 and cfg["kernel_blocks"] == 2
     assert cfg["model"]["d_model"] == 64 and cfg["parameters"] > 0
+
+
+def test_local_step_times_every_variant_against_the_default():
+    out = _bench("local-step", "--profiles", "B,A-wifi", "--steps", "1", "--repeats", "1",
+                 "--warmup", "0")  # fmt: skip
+    rows = out["rows"]
+    assert [(r["profile"], r["variant"]) for r in rows] == [
+        (p, v) for p in ("B", "A-wifi") for v in ("default", "features-32", "unfused-adamw")
+    ]
+    assert all(_positive(r["step_ms"], r["ratio"]) for r in rows)
+    assert all(r["ratio"] == 1.0 for r in rows if r["variant"] == "default")
+    assert out["config"]["steps"] == 1 and out["config"]["features"] == ModelConfig().features
+    result = runner.invoke(app, ["bench", "local-step", "--profiles", "B,D", "--json"])
+    assert result.exit_code != 0 and "unknown profiles ['D']" in result.output
 
 
 def test_bench_rejects_a_missing_device_and_bad_lists():

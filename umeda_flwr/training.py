@@ -183,12 +183,19 @@ class TrainResult:
 
 
 def make_optimizer(
-    model: UmedaModel, *, lr: float, weight_decay: float, locator_lr: float | None = None
+    model: UmedaModel,
+    *,
+    lr: float,
+    weight_decay: float,
+    locator_lr: float | None = None,
+    fused: bool = True,
 ) -> torch.optim.AdamW:
     """AdamW over ``model``'s parameters; the Wi-Fi locator's at ``locator_lr``.
 
     ``locator_lr`` defaults to ``WIFI_LOCATOR_LR_SCALE * lr``; a run takes it from
-    :meth:`~umeda_flwr.config.UmedaConfig.locator_lr`.
+    :meth:`~umeda_flwr.config.UmedaConfig.locator_lr`. ``fused`` picks torch's fused AdamW
+    kernel (one call a parameter instead of ~15 ops; the same update up to float rounding):
+    6 to 14 % off a client's local step on one CPU thread (`umeda bench local-step`).
     """
     locator = {id(p) for p in model.wifi_locator.parameters()}
     fast = WIFI_LOCATOR_LR_SCALE * lr if locator_lr is None else locator_lr
@@ -196,7 +203,7 @@ def make_optimizer(
         {"params": [p for p in model.parameters() if id(p) not in locator], "lr": lr},
         {"params": list(model.wifi_locator.parameters()), "lr": fast},
     ]
-    return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay)
+    return torch.optim.AdamW(groups, lr=lr, weight_decay=weight_decay, fused=fused)
 
 
 def train_local(
@@ -214,8 +221,11 @@ def train_local(
     locator_lr: float | None = None,
     logit_adjustment: bool = False,
     action_weight: float = ACTION_LOSS_WEIGHT,
+    fused: bool = True,
 ) -> TrainResult:
     """Run ``steps`` AdamW steps on mini-batches of ``data``; the model is updated in place.
+
+    ``fused``: torch's fused AdamW kernel (:func:`make_optimizer`).
 
     ``locator_lr`` is the Wi-Fi locator's lr (default ``WIFI_LOCATOR_LR_SCALE * lr``).
 
@@ -239,7 +249,9 @@ def train_local(
     if not 0.0 <= single_view <= 1.0:
         raise ValueError(f"single_view must be in [0, 1], got {single_view}")
     model.train()
-    optimizer = make_optimizer(model, lr=lr, weight_decay=weight_decay, locator_lr=locator_lr)
+    optimizer = make_optimizer(
+        model, lr=lr, weight_decay=weight_decay, locator_lr=locator_lr, fused=fused
+    )
     named = dict(model.named_parameters())
     anchor = {k: p.detach().clone() for k, p in named.items()} if proximal_mu > 0 else {}
     unknown = sorted(set(correction or {}) - set(named))

@@ -284,3 +284,50 @@ def bench_round(
         )
 
     _emit(result, as_json, table)
+
+
+@bench_app.command("local-step")
+def bench_local_step(
+    as_json: JsonOption = False,
+    profiles: Annotated[
+        str, typer.Option(help="Sensor profiles, comma-separated (A-wifi, B, C, A-lidar).")
+    ] = "A-wifi,B,C,A-lidar",
+    steps: Annotated[int, typer.Option(min=1, help="Local steps in one unit of work.")] = 10,
+    repeats: RepeatsOption = 5,
+    warmup: WarmupOption = 1,
+    threads: Annotated[
+        int, typer.Option(min=0, help="Torch intra-op threads; 1 as a simulation client.")
+    ] = 1,
+    quiet: QuietOption = False,
+) -> None:
+    """A client's local training step per sensor profile, against two earlier choices; CPU."""
+    from umeda_flwr.bench import local_step
+
+    result = _run(
+        local_step.run,
+        threads,
+        profiles=tuple(p.strip() for p in profiles.split(",") if p.strip()),
+        steps=steps,
+        repeats=repeats,
+        warmup=warmup,
+        progress=not quiet,
+    )
+
+    def table(r: dict[str, Any]) -> str:
+        cols = [
+            ("profile", "profile", "s"),
+            ("variant", "variant", "s"),
+            ("step_ms", "step_ms", ".1f"),
+            ("step_cpu_ms", "cpu_ms", ".1f"),
+            ("ratio", "vs_default", ".3f"),
+            ("cpu_ratio", "cpu_vs_default", ".3f"),
+        ]
+        c = r["config"]
+        return (
+            _format(r["rows"], cols)
+            + f"\n{c['steps']} steps a unit, batch {c['batch_size']}, {c['features']} features"
+            + " (default)\n"
+            + _footer(c)
+        )
+
+    _emit(result, as_json, table)
