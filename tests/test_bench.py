@@ -34,7 +34,7 @@ def test_sglt_rows_cover_every_length_with_consistent_fields():
     rows = out["rows"]
     assert [r["L"] for r in rows] == [16, 32]
     for r in rows:
-        assert (r["d_model"], r["heads"], r["features"]) == (64, 4, 32)
+        assert (r["d_model"], r["heads"], r["features"]) == (64, 4, 16)
         assert r["batch"] == 64 // r["L"]
         assert _positive(r["lat_ms"], r["sglt_ms"], r["softmax_ms"], r["sglt_over_lat"])
         lo, hi = r["sglt_over_lat_range"]

@@ -231,7 +231,7 @@ class ModelConfig:
     d_model: int = 64
     heads: int = 4
     layers: int = 2
-    features: int = 32
+    features: int = 16
     attention: str = "sglt"
     gate: str = "soft"
     tau: float = 0.05
@@ -541,7 +541,7 @@ class UmedaConfig:
     fraction_evaluate: float = 1.0
     evaluate_every: int = 5
     min_available_nodes: int = 2
-    local_steps: int = 33
+    local_steps: int = 35
     batch_size: int = 32
     lr: float = 1e-3
     lr_schedule: str = "late-cosine"
