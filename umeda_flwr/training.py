@@ -195,7 +195,8 @@ def make_optimizer(
     ``locator_lr`` defaults to ``WIFI_LOCATOR_LR_SCALE * lr``; a run takes it from
     :meth:`~umeda_flwr.config.UmedaConfig.locator_lr`. ``fused`` picks torch's fused AdamW
     kernel (one call a parameter instead of ~15 ops; the same update up to float rounding):
-    6 to 14 % off a client's local step on one CPU thread (`umeda bench local-step`).
+    the unfused loop is 3 to 9 % slower a local step on one CPU thread (`umeda bench
+    local-step`).
     """
     locator = {id(p) for p in model.wifi_locator.parameters()}
     fast = WIFI_LOCATOR_LR_SCALE * lr if locator_lr is None else locator_lr
