@@ -226,6 +226,14 @@ def test_point_tokens_cap_a_dense_cloud_with_fatter_slices():
     assert torch.allclose(dense, expected, atol=1e-6)
     with pytest.raises(ValueError, match="max_tokens"):
         PointTokenizer(8, modality="lidar", max_tokens=-1)
+    # The run config's model.point-tokens reaches every point tokenizer (default: no cap).
+    capped = build_model(
+        ModelConfig(d_model=16, heads=2, features=4, point_tokens=4), num_actions=3
+    )
+    assert [capped.tokenizers[m].group_size(512) for m in ("lidar", "mmwave")] == [128, 128]
+    assert build_model(CFG, num_actions=3).tokenizers["lidar"].group_size(512) == 8
+    with pytest.raises(ValueError, match="model.point-tokens"):
+        ModelConfig(point_tokens=-1)
 
 
 def test_wifi_frame_maps_to_the_scene():
