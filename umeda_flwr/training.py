@@ -195,7 +195,7 @@ def make_optimizer(
     ``locator_lr`` defaults to ``WIFI_LOCATOR_LR_SCALE * lr``; a run takes it from
     :meth:`~umeda_flwr.config.UmedaConfig.locator_lr`. ``fused`` picks torch's fused AdamW
     kernel (one call a parameter instead of ~15 ops; the same update up to float rounding):
-    the unfused loop is 3 to 9 % slower a local step on one CPU thread (`umeda bench
+    the unfused loop is 3 to 11 % slower a local step on one CPU thread (`umeda bench
     local-step`).
     """
     locator = {id(p) for p in model.wifi_locator.parameters()}
@@ -296,12 +296,14 @@ def client_training(
     batch_size: int | None = None,
     proximal_mu: float = 0.0,
     correction: dict[str, Tensor] | None = None,
+    fused: bool = True,
 ) -> TrainResult:
     """Client ``partition_id``'s local training in ``server_round``, as the ClientApp runs it.
 
     The run's steps, batch size, lr schedules, weight decay and single-stream views, on the
     client's own seed stream; ``steps`` / ``batch_size`` override the run's (what a
-    gradient-inversion attack replays, umeda_flwr/commands/invert.py).
+    gradient-inversion attack replays, umeda_flwr/commands/invert.py). ``fused=False`` is
+    torch's per-parameter AdamW loop (:func:`make_optimizer`; `umeda bench local-step`).
     """
     return train_local(
         model,
@@ -317,6 +319,7 @@ def client_training(
         correction=correction,
         logit_adjustment=cfg.logit_adjustment,
         action_weight=cfg.action_loss_weight,
+        fused=fused,
     )
 
 

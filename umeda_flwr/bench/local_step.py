@@ -1,11 +1,11 @@
 """``umeda bench local-step``: a client's local training step, per sensor profile and variant.
 
 The Quickstart's run time is the clients' local training: 12 clients x ``local-steps``
-AdamW steps a round on two simulation workers (docs/results.md). A unit of work here is
-``steps`` calls of :func:`~umeda_flwr.training.train_local` on the training split of one
-client of each profile of the default federation (partition ids 0 to 3: A-wifi, B, C,
-A-lidar), from a fresh model, exactly as the ClientApp trains. The variants change one
-thing each against the run config's model (``default``):
+AdamW steps a round on two simulation workers (docs/results.md). A unit of work here is one
+client's round-1 training (:func:`~umeda_flwr.training.client_training`, as the ClientApp
+runs it) cut to ``steps`` steps, from a fresh model, for one client of each profile of the
+default federation (partition ids 0 to 3: A-wifi, B, C, A-lidar). The variants change one
+thing each against the run config's (``default``):
 
 - ``features-32``: 32 FAVOR+ features per head (the default until 2026-12-22, 16 since);
 - ``unfused-adamw``: torch's per-parameter AdamW loop instead of the fused kernel.
@@ -27,34 +27,24 @@ from umeda_flwr.bench.timing import environment, interleaved
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.federation import load_client, num_actions
 from umeda_flwr.nn.model import build_model
-from umeda_flwr.seeds import derived_generator
-from umeda_flwr.training import TensorData, to_tensors, train_local
+from umeda_flwr.training import TensorData, client_training, to_tensors
 
 #: Partition ids of one client per profile in the default federation (types A, B, C cycled).
 PROFILE_CLIENTS = {"A-wifi": 0, "B": 1, "C": 2, "A-lidar": 3}
 VARIANTS = ("default", "features-32", "unfused-adamw")
 
 
-def _unit(cfg: UmedaConfig, data: TensorData, variant: str, steps: int) -> Callable[[], Any]:
-    model_cfg = cfg.model
+def _unit(
+    cfg: UmedaConfig, data: TensorData, pid: int, variant: str, steps: int
+) -> Callable[[], Any]:
     if variant == "features-32":
-        model_cfg = dataclasses.replace(model_cfg, features=32)
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, features=32))
     fused = variant != "unfused-adamw"
 
     def run() -> Any:
-        model = build_model(model_cfg, num_actions=num_actions(cfg), seed=cfg.seed)
-        return train_local(
-            model,
-            data,
-            steps=steps,
-            batch_size=cfg.batch_size,
-            lr=cfg.round_lr(1),
-            weight_decay=cfg.weight_decay,
-            locator_lr=cfg.locator_lr(1),
-            logit_adjustment=cfg.logit_adjustment,
-            action_weight=cfg.action_loss_weight,
-            generator=derived_generator(cfg.seed, 0),
-            fused=fused,
+        model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
+        return client_training(
+            cfg, model, data, partition_id=pid, server_round=1, steps=steps, fused=fused
         )
 
     return run
@@ -79,11 +69,11 @@ def run(
     num_partitions = max(PROFILE_CLIENTS.values()) + 1
     rows = []
     for profile in profiles:
-        client = load_client(cfg, PROFILE_CLIENTS[profile], num_partitions)
-        data = to_tensors(client.train)
+        pid = PROFILE_CLIENTS[profile]
+        data = to_tensors(load_client(cfg, pid, num_partitions).train)
         if progress:
             print(f"[bench local-step] {profile}: {len(data)} samples", file=sys.stderr)
-        units = {v: _unit(cfg, data, v, steps) for v in VARIANTS}
+        units = {v: _unit(cfg, data, pid, v, steps) for v in VARIANTS}
         timed = interleaved(units, repeats=repeats, warmup=warmup, reference="default")
         for variant in VARIANTS:
             t = timed[variant]

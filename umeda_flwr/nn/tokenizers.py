@@ -192,7 +192,8 @@ class PointTokenizer(nn.Module):
         group_mask = group_mask.reshape(b, groups)
         # Trailing groups that no sample of the batch fills (padding and dropped points sort
         # last) are left out: the encoder would only mask them.
-        used = int(group_mask.any(0).nonzero().max()) + 1 if bool(group_mask.any()) else 1
+        filled = group_mask.any(0).nonzero()
+        used = int(filled.max()) + 1 if len(filled) else 1
         pooled = pooled.reshape(b, groups, -1)[:, :used]
         group_mask = group_mask[:, :used]
         tokens = self.pool_proj(torch.where(group_mask.unsqueeze(-1), pooled, 0.0))
