@@ -146,6 +146,7 @@ class LocalGrid(Grid):
             for i, node in enumerate(ids)
         }
         self.sent: list[Message] = []
+        self._replies: dict[str, Message] = {}
 
     def partition(self, node_id: int) -> int:
         """The partition that node ``node_id`` holds."""
@@ -165,13 +166,8 @@ class LocalGrid(Grid):
         return sorted(self.contexts)  # by node ID, as the SuperLink's database lists them
 
     def push_messages(self, messages):
-        raise NotImplementedError
-
-    def pull_messages(self, message_ids):
-        raise NotImplementedError
-
-    def send_and_receive(self, messages, *, timeout=None):
-        replies = []
+        """Run each message's client now; its reply waits for :meth:`pull_messages`."""
+        ids = []
         for msg in messages:
             msg.metadata.__dict__["_message_id"] = uuid.uuid4().hex
             self.sent.append(msg)
@@ -181,5 +177,12 @@ class LocalGrid(Grid):
             except Exception as err:  # what Flower does with a ClientApp exception
                 reply = Message(Error(code=1, reason=f"{type(err).__name__}: {err}"), reply_to=msg)
             if reply is not None:
-                replies.append(reply)
-        return replies
+                self._replies[msg.metadata.message_id] = reply
+            ids.append(msg.metadata.message_id)
+        return ids
+
+    def pull_messages(self, message_ids):
+        return [self._replies.pop(i) for i in message_ids if i in self._replies]
+
+    def send_and_receive(self, messages, *, timeout=None):
+        return self.pull_messages(self.push_messages(messages))

@@ -56,6 +56,7 @@ def test_overrides_are_typed():
         ("aggregation.locator-momentum", 1.0, "aggregation.locator-momentum"),
         ("action-loss-weight", 0.0, "action-loss-weight"),
         ("aggregation.locator-momentum", -0.1, "aggregation.locator-momentum"),
+        ("poll-interval", 0.0, "poll-interval"),
         ("no-such-key", 1, "no-such-key"),
     ],
 )

@@ -39,7 +39,7 @@ SCHEMA = 1
 # The folder of a run folder that keeps the models of earlier rounds (snapshot-every).
 SNAPSHOT_DIR = "models"
 # Keys a resumed run may change; everything else must match the checkpoint's run config.
-RESUMABLE_CHANGES = ("num-server-rounds", "resume", "run-name", "output-dir")
+RESUMABLE_CHANGES = ("num-server-rounds", "resume", "run-name", "output-dir", "poll-interval")
 
 
 @dataclass

@@ -561,6 +561,7 @@ class UmedaConfig:
     snapshot_every: int = 0
     server_threads: int = 1
     client_threads: int = 0
+    poll_interval: float = 0.2
     data: DataConfig = field(default_factory=DataConfig)
     mmfi: MMFiConfig = field(default_factory=MMFiConfig)
     reli11d: Reli11dConfig = field(default_factory=Reli11dConfig)
@@ -607,6 +608,7 @@ class UmedaConfig:
         )
         _check(self.server_threads >= 0, "server-threads", "must be >= 0 (0 = torch's default)")
         _check(self.client_threads >= 0, "client-threads", "must be >= 0 (0 = torch's default)")
+        _check(self.poll_interval > 0.0, "poll-interval", "must be > 0 (seconds)")
         _check(bool(self.output_dir.strip()), "output-dir", "must not be empty")
         _check(
             "/" not in self.run_name and self.run_name not in (".", ".."),

@@ -92,6 +92,10 @@ KEY_HELP: dict[str, str] = {
         "torch threads of the ServerApp process (aggregation, global evaluation); 0 = torch's "
         "default"
     ),
+    "poll-interval": (
+        "seconds between two pulls of the ServerApp for outstanding replies (Flower's own "
+        "grid waits 3 s); timing only, no result depends on it"
+    ),
     "client-threads": (
         "torch threads of each ClientApp process; 0 = torch's default (in a simulation, what "
         "`client-resources-num-cpus` gives an actor)"

@@ -31,6 +31,7 @@ from umeda_flwr.config import SUM_MECHANISMS, ConfigError, UmedaConfig
 from umeda_flwr.data.federation import load_global, num_actions, training_labels
 from umeda_flwr.evaluation import Estimates, HeldOut, Report, reference_scores, score
 from umeda_flwr.evaluation import merge as merge_reports
+from umeda_flwr.grid import PromptGrid
 from umeda_flwr.metering import MeteredGrid, RoundLog, folder_mb, process_rss_mb
 from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys, trainable_keys
 from umeda_flwr.privacy.accounting import exact_epsilon, run_calibration
@@ -50,6 +51,7 @@ def main(grid: Grid, context: Context) -> None:
     """Run ``num-server-rounds`` rounds of the configured strategy and save everything."""
     cfg = UmedaConfig.from_run_config(context.run_config)
     use_threads(cfg.server_threads)
+    grid = PromptGrid(grid, interval=cfg.poll_interval)  # not Flower's 3 s between pulls
     strategy = build_strategy(cfg)
     model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
     initial = cfg.check_init_from()
