@@ -65,9 +65,10 @@ class PromptGrid(GridProxy):
     deployment) sleeps 3 s between two pulls, so every exchange ends on average 1.5 s and at
     worst 3 s after its last reply came in: the Quickstart has 25 exchanges (the partition
     query, 20 training and 4 evaluation rounds), so about 35 s of its run went to waiting.
-    One pull that finds nothing new is one small request to the SuperLink. The replies are returned in the order of the messages they
-    answer (the strategies sort them anyway: strategies/validation.py); with ``timeout`` the
-    replies in by then are returned, as Flower's grid does.
+    One pull that finds nothing new is one small request to the SuperLink. The replies are
+    returned in the order of the messages they answer (the strategies sort them anyway:
+    strategies/validation.py); with ``timeout`` the replies in by then are returned, as
+    Flower's grid does.
     """
 
     def __init__(
@@ -89,7 +90,7 @@ class PromptGrid(GridProxy):
         self, messages: Iterable[Message], *, timeout: float | None = None
     ) -> Iterable[Message]:
         sent = list(self._grid.push_messages(messages))
-        del messages  # the pushed contents can be freed while the nodes work
+        del messages  # as Flower's grid: this frame holds no message while it waits
         deadline = None if timeout is None else self._clock() + timeout
         pending, replies = set(sent), {}
         while pending:
