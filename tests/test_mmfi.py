@@ -198,7 +198,11 @@ def test_round_trip_simulator_export_reader_gives_the_same_arrays(tmp_path):
     np.testing.assert_allclose(norm.inputs["wifi-csi"], (csi - lo) / (hi - lo), atol=1e-6)
 
 
-def test_export_is_a_pure_function_of_its_arguments(tmp_path):
+def test_export_is_a_pure_function_of_its_arguments(tmp_path, monkeypatch):
+    # scipy's .mat writer puts time.asctime() into the header: make every call differ, as
+    # two exports a second apart do.
+    calls = iter(range(10**6))
+    monkeypatch.setattr("time.asctime", lambda *_: f"call {next(calls)}")
     a, b = tmp_path / "a", tmp_path / "b"
     mmfi.export_simulation(a, scenes=1, subjects_per_scene=1, actions=2, frames=3, seed=4)
     mmfi.export_simulation(b, scenes=1, subjects_per_scene=2, actions=2, frames=3, seed=4)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
@@ -63,6 +64,8 @@ ACTION_MOTIONS: dict[str, tuple[str, bool]] = {
 }
 _LEFT_RIGHT = ((1, 4), (2, 5), (3, 6), (11, 14), (12, 15), (13, 16))
 _VELOCITY_DT = 0.005
+# The 116-byte text at the start of a MAT 5 file (scipy's says when it was written).
+_MAT_DESCRIPTION = b"MATLAB 5.0 MAT-file, written by umeda_flwr's MM-Fi export".ljust(116)
 
 
 def _sequence_times(frames: int) -> np.ndarray:
@@ -163,7 +166,13 @@ def write_sequence(root: str | Path, seq: SequenceKey, data: SensingData) -> Pat
             if name in POINT_CHANNELS:
                 path.write_bytes(arr[data.masks[name][i]].astype(np.float64).tobytes())
             elif name == "wifi-csi":
-                savemat(str(path), {CSI_KEY: arr.astype(np.float64)})
+                buffer = io.BytesIO()
+                savemat(buffer, {CSI_KEY: arr.astype(np.float64)})
+                raw = bytearray(buffer.getvalue())
+                # scipy writes the time into the header text: a fixed one keeps the bytes
+                # a pure function of the data.
+                raw[: len(_MAT_DESCRIPTION)] = _MAT_DESCRIPTION
+                path.write_bytes(bytes(raw))
             else:
                 mm = np.clip(np.round(arr.astype(np.float64) * 1000.0), 0, 65535)
                 Image.fromarray(mm.astype(np.uint16)).save(path, format="PNG")
