@@ -2,6 +2,7 @@
 
 import csv
 import json
+import mmap
 import sys
 
 import numpy as np
@@ -121,10 +122,14 @@ def test_round_records_carry_the_servers_memory_and_the_run_folders_size(tmp_pat
     (tmp_path / "y.bin").write_bytes(b"\0" * 500_000)
     assert folder_mb(tmp_path) == pytest.approx(2.0)
     assert folder_mb(tmp_path / "missing") == 0.0
+    # Fresh anonymous pages, written: a malloc'd array may reuse heap memory that
+    # earlier tests freed and that is still resident, and then RSS does not move.
+    block = mmap.mmap(-1, 50_000_000)
     before = process_rss_mb()
-    block = np.ones(50_000_000 // 8)  # 50 MB, touched
+    for _ in range(50):
+        block.write(b"\1" * 1_000_000)
     assert process_rss_mb() > before + 40 or sys.platform != "linux"
-    del block
+    block.close()
 
 
 def test_jsonable_turns_every_non_finite_number_into_null():
