@@ -252,11 +252,16 @@ def test_run_loop_resumes_forces_and_reuses(tmp_path):
     folder = _experiment_folder(tmp_path, {"a": {"strategy": "fedavg"}, "b": {"lr": 0.002}})
     out = tmp_path / "results" / "demo"
     FakeRunner.calls = []
+    said: list[str] = []
     rows = run_experiment(
-        load_experiment(folder), out, app=ROOT, runner_factory=FakeRunner, echo=lambda s: None
+        load_experiment(folder), out, app=ROOT, runner_factory=FakeRunner, echo=said.append
     )
     # Seed-major order, one JSON per run, summary over both seeds.
     assert FakeRunner.calls == ["a-seed0", "b-seed0", "a-seed1", "b-seed1"]
+    # Each run's line names the log that `flwr run` writes, to follow a long run.
+    log = out / "flwr-outputs" / "a-seed0.log"
+    assert f"[1/4] a-seed0: running (12 clients; its log: {log}) ..." in said
+    assert log.read_text() == "ok\n"
     assert sorted(p.name for p in (out / "runs").iterdir()) == [
         "a-seed0.json",
         "a-seed1.json",

@@ -200,7 +200,7 @@ def run_experiment(
                 continue
             if runner is None:
                 runner = runner_factory(app)
-            echo(f"{prefix}: running ({clients} clients) ...")
+            echo(f"{prefix}: running ({clients} clients; its log: {work / f'{rid}.log'}) ...")
             try:
                 record = _run_one(runner, experiment, config, work, rid, clients)
             except ExperimentError as err:  # the other runs can still go on
