@@ -8,14 +8,19 @@ and environments, also when the test fails.
 
 from __future__ import annotations
 
+import atexit
+import functools
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import tomllib
 from flwr.app import Context, Error, Message, Metadata, RecordDict
 from flwr.serverapp import Grid
 
@@ -29,6 +34,7 @@ __all__ = [
     "ROOT",
     "SMALL_RUN",
     "TINY_RUN",
+    "app_dir",
     "flwr_environment",
     "flwr_run",
     "free_port",
@@ -40,6 +46,29 @@ __all__ = [
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 FLWR = BIN / "flwr"
+
+
+@functools.cache
+def app_dir() -> Path:
+    """A folder holding only the files of the app's bundle: what the tests `flwr run`.
+
+    `flwr run DIR` lists every file under DIR before it keeps the bundle's (pyproject's
+    `fab-include`): in a checkout with the README's `.venv` that is some 47,000 files and
+    about 9 s of every run on the 2-core machine. The copy bundles to the same FAB
+    (tests/test_docker_files.py checks it); it is made once a session and removed at exit.
+    """
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        patterns = tomllib.load(f)["tool"]["flwr"]["app"]["fab-include"]
+    dest = Path(tempfile.mkdtemp(prefix="umeda-app-"))
+    atexit.register(shutil.rmtree, dest, ignore_errors=True)
+    shutil.copy2(ROOT / "pyproject.toml", dest / "pyproject.toml")
+    for pattern in patterns:
+        for path in ROOT.glob(pattern):
+            target = dest / path.relative_to(ROOT)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(path, target)
+    return dest
+
 
 # A run small enough for CI: two rounds, a few steps, a narrow model.
 SMALL_RUN = (
@@ -101,7 +130,7 @@ def flwr_run(
     cmd = [
         str(FLWR),
         "run",
-        str(ROOT),
+        str(app_dir()),
         "--stream",
         "--run-config",
         run_config,

@@ -22,7 +22,7 @@ import pytest
 import tomli_w
 from flwr.common.config import parse_config_args
 
-from tests.support import FLWR, ROOT, SMALL_RUN, stop_processes_mentioning
+from tests.support import FLWR, SMALL_RUN, app_dir, stop_processes_mentioning
 from umeda_flwr.config import CHECKPOINT_FILE
 from umeda_flwr.deploy import flower_config
 from umeda_flwr.deploy.certs import make_node_keys
@@ -90,7 +90,15 @@ def _run_command(out: Path, run_name: str, extra: str = "") -> list[str]:
     overrides = parse_config_args([f"{SMALL_RUN} output-dir='{out}' run-name='{run_name}' {extra}"])
     config_file = out / f"{run_name}.toml"
     config_file.write_text(tomli_w.dumps(overrides))
-    return [str(FLWR), "run", str(ROOT), CONNECTION, "--stream", "--run-config", str(config_file)]
+    return [
+        str(FLWR),
+        "run",
+        str(app_dir()),
+        CONNECTION,
+        "--stream",
+        "--run-config",
+        str(config_file),
+    ]
 
 
 def _log(record) -> str:

@@ -19,7 +19,7 @@ from flwr.supercore.cli.flower_superexec import _parse_args as superexec_parser
 from flwr.superlink.cli.flower_superlink import _parse_args_run_superlink
 from flwr.supernode.cli.flower_supernode import _parse_args_run_supernode
 
-from tests.support import BIN, ROOT
+from tests.support import BIN, ROOT, app_dir
 from umeda_flwr.deploy.certs import make_certificates, make_node_keys
 
 DOCKER = ROOT / "docker"
@@ -124,6 +124,11 @@ def test_edge_compose_needs_its_settings():
 
 def _fab(app, out):
     """Build the FAB `flwr run` would ship for ``app``; its member names and size."""
+    return _fab_file(app, out)[:2]
+
+
+def _fab_file(app, out):
+    """Build the FAB `flwr run` would ship for ``app``: member names, size, bytes."""
     proc = subprocess.run(
         [str(BIN / "flwr"), "build", "--app", str(app)],
         cwd=out,
@@ -133,14 +138,14 @@ def _fab(app, out):
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (fab,) = out.glob("*.fab")
-    return zipfile.ZipFile(fab).namelist(), fab.stat().st_size
+    return zipfile.ZipFile(fab).namelist(), fab.stat().st_size, fab.read_bytes()
 
 
 def test_the_app_bundle_is_the_code_and_builds_from_the_images_files(tmp_path):
     # From the repository: the code only, not results/ (megabytes of run JSON once pushed
     # the bundle past Flower's 10 MB limit).
     (tmp_path / "repo").mkdir()
-    names, size = _fab(ROOT, tmp_path / "repo")
+    names, size, fab = _fab_file(ROOT, tmp_path / "repo")
     assert "umeda_flwr/server_app.py" in names and "clients/client_app.py" in names
     assert not any(n.startswith(("results/", "docs/", "conf/", "tests/")) for n in names)
     assert size < 2_000_000
@@ -153,3 +158,6 @@ def test_the_app_bundle_is_the_code_and_builds_from_the_images_files(tmp_path):
         shutil.copytree(ROOT / package, image / package)
     (tmp_path / "out").mkdir()
     assert "strategies/private_sum.py" in _fab(image, tmp_path / "out")[0]
+    # The tests' `flwr run` folder (tests.support.app_dir) bundles to the same FAB.
+    (tmp_path / "tests-app").mkdir()
+    assert _fab_file(app_dir(), tmp_path / "tests-app")[2] == fab

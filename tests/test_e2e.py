@@ -13,8 +13,8 @@ import pytest
 
 from tests.support import (
     FLWR,
-    ROOT,
     SMALL_RUN,
+    app_dir,
     flwr_environment,
     flwr_run,
     stop_processes_mentioning,
@@ -91,7 +91,7 @@ def test_bad_config_stops_before_round_one(flwr_env, tmp_path):
     cmd = [
         str(FLWR),
         "run",
-        str(ROOT),
+        str(app_dir()),
         "--stream",
         "--run-config",
         f"model.gate='medium' output-dir='{tmp_path}'",

@@ -410,7 +410,7 @@ def test_a_failing_run_does_not_stop_the_others(tmp_path):
 
 @pytest.mark.e2e
 def test_experiment_runs_scaffold_through_flwr_run_and_stops_its_superlink(tmp_path):
-    from tests.support import SMALL_RUN, pids_mentioning
+    from tests.support import SMALL_RUN, app_dir, pids_mentioning
 
     folder = tmp_path / "conf" / "e2e"
     folder.mkdir(parents=True)
@@ -430,7 +430,7 @@ def test_experiment_runs_scaffold_through_flwr_run_and_stops_its_superlink(tmp_p
     out = tmp_path / "results" / "e2e"
     lines = []
     rows = run_experiment(
-        load_experiment(folder), out, app=ROOT, runner_factory=Recording, echo=lines.append
+        load_experiment(folder), out, app=app_dir(), runner_factory=Recording, echo=lines.append
     )
     record = json.loads((out / "runs" / "scaffold-seed0.json").read_text())
     assert record["config"]["strategy"] == "scaffold" and len(record["rounds"]) == 3

@@ -15,7 +15,14 @@ import pytest
 import tomli_w
 import tomllib
 
-from tests.support import FLWR, ROOT, SMALL_RUN, flwr_environment, stop_processes_mentioning
+from tests.support import (
+    FLWR,
+    ROOT,
+    SMALL_RUN,
+    app_dir,
+    flwr_environment,
+    stop_processes_mentioning,
+)
 
 pytestmark = pytest.mark.e2e
 
@@ -138,7 +145,7 @@ def test_run_with_faulty_nodes_drops_each_and_keeps_learning(flwr_env, faulty_ap
 
 
 def test_bad_privacy_epsilon_stops_before_round_one(flwr_env, tmp_path):
-    rc, log = _run(flwr_env, ROOT, f"privacy.epsilon=-1 output-dir='{tmp_path}'", supernodes=2)
+    rc, log = _run(flwr_env, app_dir(), f"privacy.epsilon=-1 output-dir='{tmp_path}'", supernodes=2)
     assert "privacy.epsilon" in log and "must be > 0" in log, log
     assert "[ROUND 1" not in log
     assert not any(tmp_path.iterdir())

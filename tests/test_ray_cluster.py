@@ -19,8 +19,8 @@ import pytest
 from tests.support import (
     BIN,
     FLWR,
-    ROOT,
     SMALL_RUN,
+    app_dir,
     flwr_environment,
     free_port,
     pids_mentioning,
@@ -86,7 +86,7 @@ def test_flwr_run_attaches_to_a_running_ray_cluster(ray_head, tmp_path):
     cmd = [
         str(FLWR),
         "run",
-        str(ROOT),
+        str(app_dir()),
         "--stream",
         "--run-config",
         f"{SMALL_RUN} output-dir='{tmp_path}' run-name='ray' fraction-evaluate=0.0",
