@@ -6,6 +6,7 @@ mounts or a Dockerfile copies exists (certificates and keys as `umeda deploy cer
 them). The images themselves are not built here.
 """
 
+import io
 import re
 import shutil
 import subprocess
@@ -160,4 +161,14 @@ def test_the_app_bundle_is_the_code_and_builds_from_the_images_files(tmp_path):
     assert "strategies/private_sum.py" in _fab(image, tmp_path / "out")[0]
     # The tests' `flwr run` folder (tests.support.app_dir) bundles to the same FAB.
     (tmp_path / "tests-app").mkdir()
-    assert _fab_file(app_dir(), tmp_path / "tests-app")[2] == fab
+    copy = _fab_file(app_dir(), tmp_path / "tests-app")[2]
+    assert copy == fab, _content_difference(fab, copy)
+
+
+def _content_difference(fab: bytes, other: bytes) -> set[str]:
+    """The lines of the two FABs' `.info/CONTENT` (path, sha256, size) that differ."""
+    lines = [
+        set(zipfile.ZipFile(io.BytesIO(f)).read(".info/CONTENT").decode().splitlines())
+        for f in (fab, other)
+    ]
+    return lines[0] ^ lines[1]
