@@ -124,11 +124,6 @@ def test_edge_compose_needs_its_settings():
 
 
 def _fab(app, out):
-    """Build the FAB `flwr run` would ship for ``app``; its member names and size."""
-    return _fab_file(app, out)[:2]
-
-
-def _fab_file(app, out):
     """Build the FAB `flwr run` would ship for ``app``: member names, size, bytes."""
     proc = subprocess.run(
         [str(BIN / "flwr"), "build", "--app", str(app)],
@@ -146,7 +141,7 @@ def test_the_app_bundle_is_the_code_and_builds_from_the_images_files(tmp_path):
     # From the repository: the code only, not results/ (megabytes of run JSON once pushed
     # the bundle past Flower's 10 MB limit).
     (tmp_path / "repo").mkdir()
-    names, size, fab = _fab_file(ROOT, tmp_path / "repo")
+    names, size, fab = _fab(ROOT, tmp_path / "repo")
     assert "umeda_flwr/server_app.py" in names and "clients/client_app.py" in names
     assert not any(n.startswith(("results/", "docs/", "conf/", "tests/")) for n in names)
     assert size < 2_000_000
@@ -161,7 +156,7 @@ def test_the_app_bundle_is_the_code_and_builds_from_the_images_files(tmp_path):
     assert "strategies/private_sum.py" in _fab(image, tmp_path / "out")[0]
     # The tests' `flwr run` folder (tests.support.app_dir) bundles to the same FAB.
     (tmp_path / "tests-app").mkdir()
-    copy = _fab_file(app_dir(), tmp_path / "tests-app")[2]
+    copy = _fab(app_dir(), tmp_path / "tests-app")[2]
     assert copy == fab, _content_difference(fab, copy)
 
 
