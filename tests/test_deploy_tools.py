@@ -2,6 +2,7 @@
 
 import dataclasses
 import ipaddress
+import socket
 import sys
 import time
 
@@ -17,7 +18,7 @@ from umeda_flwr.cli import app
 from umeda_flwr.deploy import flower_config
 from umeda_flwr.deploy.certs import make_certificates, make_node_keys
 from umeda_flwr.deploy.local import Deployment, DeploymentError, restart_superlink, start_local
-from umeda_flwr.deploy.processes import ProcessRecord, descendants, start, stop
+from umeda_flwr.deploy.processes import ProcessRecord, descendants, free_port, start, stop
 
 
 def test_server_certificate_is_signed_by_the_ca_for_every_host(tmp_path):
@@ -84,6 +85,15 @@ def _sleeper(tmp_path, name="sleeper", children=0):
         env={"PATH": "/usr/bin:/bin"},
         cwd=tmp_path,
     )
+
+
+def test_free_ports_are_never_repeated_in_one_process():
+    # Before, 500 successive picks held a repeat in 20 of 20 tries on this machine.
+    ports = [free_port() for _ in range(1000)]
+    assert len(set(ports)) == len(ports)
+    for port in ports[-5:]:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", port))
 
 
 def test_stop_ends_the_recorded_process_and_its_children(tmp_path):

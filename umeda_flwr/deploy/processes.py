@@ -14,6 +14,7 @@ import os
 import signal
 import socket
 import subprocess
+import threading
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
@@ -232,11 +233,27 @@ def _read_stat(pid: int) -> tuple[int, int, str] | None:
 # ---------------------------------------------------------------- ports and leftovers
 
 
+_PORTS_GIVEN: set[int] = set()
+_PORTS_LOCK = threading.Lock()
+
+
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port on 127.0.0.1 that is free right now and that this process never gave before.
+
+    The kernel may hand the same port to two successive ``bind(("", 0))`` once the first
+    socket is closed. Callers pick several ports before any is bound (a Ray head takes
+    five, a local SuperLink two), so a repeat would make two servers fight for one port:
+    CI saw Ray refuse ``metrics_export`` on the port of its dashboard agent.
+    """
+    with _PORTS_LOCK:
+        for _ in range(1000):
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                port = s.getsockname()[1]
+            if port not in _PORTS_GIVEN:
+                _PORTS_GIVEN.add(port)
+                return port
+    raise RuntimeError(f"no new free port after 1000 tries ({len(_PORTS_GIVEN)} given)")
 
 
 def pids_mentioning(needle: str) -> list[int]:
