@@ -19,6 +19,7 @@ from flwr.serverapp.strategy import Strategy
 from strategies import build_strategy
 from strategies.run import RunStrategy
 from strategies.validation import rules_from_config
+from umeda_flwr import polling
 from umeda_flwr.checkpoint import (
     Checkpointer,
     check_resumable,
@@ -52,6 +53,7 @@ def main(grid: Grid, context: Context) -> None:
     cfg = UmedaConfig.from_run_config(context.run_config)
     use_threads(cfg.server_threads)
     grid = PromptGrid(grid, interval=cfg.poll_interval)  # not Flower's 3 s between pulls
+    polling.install()  # the simulation engine's per-node scan of every message (in-process)
     strategy = build_strategy(cfg)
     model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
     initial = cfg.check_init_from()

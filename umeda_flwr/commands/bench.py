@@ -331,3 +331,28 @@ def bench_local_step(
         )
 
     _emit(result, as_json, table)
+
+
+@bench_app.command("polling")
+def bench_polling(
+    as_json: JsonOption = False,
+    nodes: Annotated[int, typer.Option(min=1, help="Simulated nodes (SuperNodes).")] = 1000,
+    messages: Annotated[
+        int, typer.Option(min=0, help="Messages stored, one each for the first nodes.")
+    ] = 100,
+    repeats: RepeatsOption = 5,
+) -> None:
+    """The simulation engine's poll of every node: Flower's get_message_ins against ours."""
+    from umeda_flwr.bench import polling
+
+    result = _run(polling.run, 0, nodes=nodes, messages=messages, repeats=repeats)
+
+    def table(r: dict[str, Any]) -> str:
+        c = r["config"]
+        return (
+            f"one poll of {c['nodes']} nodes with {c['messages']} messages stored, median of"
+            f" {c['repeats']}:\n  Flower {r['flower_sweep_ms']:.1f} ms, umeda"
+            f" {r['umeda_sweep_ms']:.2f} ms, ratio {r['ratio']:.0f} x"
+        )
+
+    _emit(result, as_json, table)
