@@ -25,7 +25,13 @@ from umeda_flwr.experiment import (
     summarize,
     total_bytes,
 )
-from umeda_flwr.experiment.analysis import paired_difference, paired_rows, write_paired
+from umeda_flwr.experiment.analysis import (
+    paired_difference,
+    paired_rows,
+    plot_sweep,
+    sweep_lines,
+    write_paired,
+)
 from umeda_flwr.training import TensorData, drop_modalities
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -658,3 +664,34 @@ def test_missing_scores_start_at_the_servers_own_per_profile_scores(tmp_path):
     # One sensor: nothing to drop. Two (B: LiDAR + mmWave): every sample loses one.
     assert table[(1.0, "A-lidar")]["mpjpe_mm"] == table[(0.0, "A-lidar")]["mpjpe_mm"]
     assert table[(1.0, "B")]["mpjpe_mm"] != table[(0.0, "B")]["mpjpe_mm"]
+
+
+def test_a_sweeps_plain_methods_are_its_reference_lines(tmp_path):
+    for name in ("central@8", "central@0.5", "central@2", "local@8", "clip-only", "no-dp"):
+        (tmp_path / f"{name}.toml").write_text('strategy = "fedavg"\n')
+    experiment = load_experiment(tmp_path)
+
+    def row(method, mpjpe):
+        return {
+            "method": method,
+            "mpjpe_mm_mean": mpjpe,
+            "mpjpe_mm_std": 0.0,
+            "loc_rmse_cm_mean": mpjpe / 10,
+            "loc_rmse_cm_std": 0.0,
+        }
+
+    rows = [
+        row("no-dp", 283.0),
+        row("central@8", 296.0),
+        row("clip-only", 288.0),
+        row("central@0.5", 699.0),
+        row("local@8", 642.0),
+        row("central@2", 355.0),
+    ]
+    curves, references = sweep_lines(experiment, rows)
+    assert list(curves) == ["central", "local"]
+    assert [x for x, _ in curves["central"]] == [0.5, 2.0, 8.0]
+    assert [r["mpjpe_mm_mean"] for _, r in curves["central"]] == [699.0, 355.0, 296.0]
+    assert [r["method"] for r in references] == ["clip-only", "no-dp"]
+    png = plot_sweep(experiment, rows, tmp_path / "sweep.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -170,7 +170,7 @@ def _save_figure(fig: Any, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(fig)
     return path
 
@@ -217,35 +217,83 @@ def write_analyses(
     return written
 
 
+def sweep_lines(
+    experiment: Experiment, rows: Sequence[Mapping[str, Any]]
+) -> tuple[dict[str, list[tuple[float, Mapping[str, Any]]]], list[Mapping[str, Any]]]:
+    """The summary rows of a sweep as its curves and its reference methods.
+
+    Returns ``{series: [(x, row), ...]}`` (series by name, points by x) and the rows of the
+    plain methods (no ``@x``), by name.
+    """
+    methods = {m.name: m for m in experiment.methods}
+    series: dict[str, list[tuple[float, Mapping[str, Any]]]] = {}
+    references = []
+    for row in rows:
+        m = methods[row["method"]]
+        if m.x is None:
+            references.append(row)
+        else:
+            series.setdefault(m.series, []).append((m.x, row))
+    curves = {name: sorted(series[name], key=lambda p: p[0]) for name in sorted(series)}
+    return curves, sorted(references, key=lambda r: r["method"])
+
+
 def plot_sweep(experiment: Experiment, rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
-    """MPJPE and localization RMSE against the sweep value, one line per series."""
+    """MPJPE and localization RMSE against the sweep value, one line per series.
+
+    The experiment's plain methods (no ``@x`` in the name: a clip-only or no-DP run, say)
+    are references and are drawn as dashed horizontal lines. One legend for both panels
+    sits beside them, and every series has its own colour and marker, so that a frontier of
+    twenty curves stays readable. The y axis is logarithmic when the values span more than
+    a factor of 3 (a destroyed point beside ones that learn).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
-    methods = {m.name: m for m in experiment.methods}
-    series: dict[str, list[tuple[float, Mapping[str, Any]]]] = {}
-    for row in rows:
-        m = methods[row["method"]]
-        if m.x is not None:
-            series.setdefault(m.series, []).append((m.x, row))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    series, references = sweep_lines(experiment, rows)
+    colours = plt.get_cmap("tab20").colors
+    markers = "osD^vP*Xh<>p"
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     for ax, metric, label in zip(
         axes, ("mpjpe_mm", "loc_rmse_cm"), ("MPJPE (mm)", "loc RMSE (cm)"), strict=True
     ):
-        for name, points in sorted(series.items()):
-            points.sort(key=lambda p: p[0])
-            xs = [p[0] for p in points]
+        values = []
+        for i, (name, points) in enumerate(series.items()):
             ys = [p[1][f"{metric}_mean"] for p in points]
             es = [p[1][f"{metric}_std"] for p in points]
-            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=name)
-        if any(p[1][f"{metric}_mean"] > 1e4 for pts in series.values() for p in pts):
+            values += ys
+            ax.errorbar(
+                [p[0] for p in points],
+                ys,
+                yerr=es,
+                marker=markers[i % len(markers)],
+                color=colours[i % len(colours)],
+                capsize=3,
+                label=name,
+            )
+        for i, row in enumerate(references):
+            values.append(row[f"{metric}_mean"])
+            ax.axhline(
+                row[f"{metric}_mean"],
+                color=str(0.15 + 0.5 * i / max(len(references), 1)),
+                linestyle=("--", ":", "-.")[i % 3],
+                linewidth=1.2,
+                label=f"{row['method']} (reference)",
+            )
+        positive = [v for v in values if v > 0]
+        if positive and max(positive) > 3 * min(positive):
             ax.set_yscale("log")
+            plain = FuncFormatter(lambda v, _: f"{v:g}")
+            ax.yaxis.set_major_formatter(plain)
+            ax.yaxis.set_minor_formatter(plain)
         ax.set_xlabel(experiment.x_label or "sweep value")
         ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-        ax.legend()
+        ax.grid(alpha=0.3, which="both")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize="small")
     fig.suptitle(f"experiment {experiment.name} (global held-out set)")
     return _save_figure(fig, path)
 
@@ -790,6 +838,8 @@ __all__ = [
     "final_scores",
     "paired_difference",
     "paired_rows",
+    "plot_sweep",
+    "sweep_lines",
     "transfer_target_scores",
     "SUMMARY_COLUMNS",
     "global_metrics",
