@@ -17,6 +17,7 @@ from strategies.umeda import UmedaStrategy
 from tests.support import reply_metadata
 from umeda_flwr.aggregation import ServerMomentum, aggregate_kernels, modality_aware_average
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator, project, singular_bases
+from umeda_flwr.privacy import spdp
 
 D = 6
 KERNELS = ["layers.0.attn.value.weight", "layers.1.attn.value.weight"]
@@ -171,6 +172,41 @@ def test_residual_fedavg_adds_the_out_of_subspace_mean():
             residual=residual,
         )
         np.testing.assert_allclose(out[KERNELS[0]] - g[KERNELS[0]], expected * ortho, atol=1e-4)
+
+
+def test_spdp_kappa_is_invisible_once_the_server_drops_the_residual():
+    # SP-DP noise P Z_sig + (I - P) Z_null with P from the broadcast kernel's top-r left
+    # singular vectors: the server's rank-r projection U_r^T (.) W_r removes (I - P) Z_null
+    # exactly, so kappa (the scale of Z_null) cannot change the drop-rule aggregate; with
+    # the residual kept it enters the mean. Why results/privacy-scale's kappa-1 and kappa-4
+    # runs with residual 'drop' end level to float rounding.
+    g = _global()
+    rank = 2
+    rng = np.random.default_rng(4)
+    updates = [{k: 0.1 * rng.normal(size=(D, D)) for k in KERNELS} for _ in range(3)]
+
+    def aggregate(kappa, residual):
+        gen = torch.Generator().manual_seed(11)
+        clients = []
+        for update in updates:
+            noised = {}
+            for k in KERNELS:
+                basis = spdp.signal_basis(torch.as_tensor(g[k], dtype=torch.float64), rank)
+                noise = spdp.subspace_noise(
+                    (D, D), basis, sigma_sig=0.5, kappa=kappa, generator=gen
+                )
+                noised[k] = (g[k] + update[k] + noise.numpy()).astype(np.float32)
+            clients.append(noised)
+        mean = {"aggregator": None, "rank": rank, "residual": residual}
+        return aggregate_kernels({k: g[k] for k in KERNELS}, clients, [1.0] * 3, **mean)
+
+    for k in KERNELS:
+        dropped_1, dropped_4 = aggregate(1.0, "drop")[k], aggregate(4.0, "drop")[k]
+        np.testing.assert_allclose(dropped_1, dropped_4, atol=1e-5)
+        kept_1, kept_4 = aggregate(1.0, "fedavg")[k], aggregate(4.0, "fedavg")[k]
+        # The kept residual carries the null-space noise: kappa 4 moves it by 3 x its
+        # kappa-1 part (std 0.5 / sqrt(3) an entry on the mean), far above float error.
+        assert np.abs(kept_4 - kept_1).max() > 0.1
 
 
 def test_bad_arguments_are_named():
