@@ -184,6 +184,9 @@ def test_spdp_kappa_is_invisible_once_the_server_drops_the_residual():
     rank = 2
     rng = np.random.default_rng(4)
     updates = [{k: 0.1 * rng.normal(size=(D, D)) for k in KERNELS} for _ in range(3)]
+    bases = {
+        k: spdp.signal_basis(torch.as_tensor(g[k], dtype=torch.float64), rank) for k in KERNELS
+    }
 
     def aggregate(kappa, residual):
         gen = torch.Generator().manual_seed(11)
@@ -191,22 +194,21 @@ def test_spdp_kappa_is_invisible_once_the_server_drops_the_residual():
         for update in updates:
             noised = {}
             for k in KERNELS:
-                basis = spdp.signal_basis(torch.as_tensor(g[k], dtype=torch.float64), rank)
                 noise = spdp.subspace_noise(
-                    (D, D), basis, sigma_sig=0.5, kappa=kappa, generator=gen
+                    (D, D), bases[k], sigma_sig=0.5, kappa=kappa, generator=gen
                 )
                 noised[k] = (g[k] + update[k] + noise.numpy()).astype(np.float32)
             clients.append(noised)
         mean = {"aggregator": None, "rank": rank, "residual": residual}
         return aggregate_kernels({k: g[k] for k in KERNELS}, clients, [1.0] * 3, **mean)
 
+    dropped_1, dropped_4 = aggregate(1.0, "drop"), aggregate(4.0, "drop")
+    kept_1, kept_4 = aggregate(1.0, "fedavg"), aggregate(4.0, "fedavg")
     for k in KERNELS:
-        dropped_1, dropped_4 = aggregate(1.0, "drop")[k], aggregate(4.0, "drop")[k]
-        np.testing.assert_allclose(dropped_1, dropped_4, atol=1e-5)
-        kept_1, kept_4 = aggregate(1.0, "fedavg")[k], aggregate(4.0, "fedavg")[k]
+        np.testing.assert_allclose(dropped_1[k], dropped_4[k], atol=1e-5)
         # The kept residual carries the null-space noise: kappa 4 moves it by 3 x its
         # kappa-1 part (std 0.5 / sqrt(3) an entry on the mean), far above float error.
-        assert np.abs(kept_4 - kept_1).max() > 0.1
+        assert np.abs(kept_4[k] - kept_1[k]).max() > 0.1
 
 
 def test_bad_arguments_are_named():
