@@ -11,9 +11,9 @@ cover every type), every round, and their replies look like honest ones:
 - ``duplicate``: hostile clients pair up, and the second of each pair trains on the first's
   partition with its seed, so the server receives the same update from two nodes.
 
-:func:`attack_mod` is a client mod outside the DP mod: a hostile client manipulates what an
-honest one would send, in the round's upload layout. :func:`flip_labels` is applied to the
-training split by the ClientApp.
+:func:`attack_mod` is a client mod outside the privacy guard (``clients/guard.py``): a
+hostile client manipulates what an honest one would send, in the round's upload layout.
+:func:`flip_labels` is applied to the training split by the ClientApp.
 """
 
 from __future__ import annotations
@@ -32,6 +32,8 @@ from umeda_flwr.upload import layout_of
 
 def attack_mod(msg: Message, context: Context, call_next: ClientAppCallable) -> Message:
     """An honest round, unless this partition is hostile (see the module docstring)."""
+    if msg.metadata.message_type.split(".")[0] != "train":
+        return call_next(msg, context)  # hostile clients manipulate their train replies
     attack = UmedaConfig.from_run_config(context.run_config).attack
     if attack.kind == "none" or "partition-id" not in context.node_config:
         return call_next(msg, context)

@@ -4,9 +4,11 @@ The reply carries the full model state in one ArrayRecord (so every stock Flower
 can aggregate it), or the part of it that the message's upload layout asks for
 (``umeda_flwr/upload.py``: only the trained keys, kernels as spectral coefficients), the
 keys this client actually trained in a ConfigRecord beside it
-(DESIGN.md 3.8), and metrics weighted by ``num-examples``. With ``privacy.mechanism`` set,
-:func:`clients.spdp_mod.spdp_mod` clips and noises the update before the reply leaves the
-node and refuses a round past the client's budget.
+(DESIGN.md 3.8), and metrics weighted by ``num-examples``. Every route passes the node's
+privacy guard (:func:`clients.guard.privacy_guard`, a mod of the whole app): it enforces the
+node's own policy, and with ``privacy.mechanism`` set it clips and noises the update before
+the reply leaves the node, keeps the node's ledger, refuses a round past the budget and
+refuses the routes DP does not cover.
 
 Baselines that need another client routine address it by action (``train.scaffold``,
 ``train.local``, ``evaluate.local``, ``train.centralized``; their strategies in
@@ -38,7 +40,7 @@ from flwr.clientapp import ClientApp
 from flwr.common import log
 
 from clients.attack import attack_mod, flip_labels
-from clients.spdp_mod import spdp_mod
+from clients.guard import privacy_guard
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.federation import load_client, load_global, num_actions
 from umeda_flwr.data.partition import ClientData
@@ -80,25 +82,26 @@ from umeda_flwr.training import (
 )
 from umeda_flwr.upload import layout_of, numpy_state
 
-app = ClientApp()
+# The attack mod is outermost: a hostile client manipulates what the guard let out.
+app = ClientApp(mods=[attack_mod, privacy_guard])
 # context.state records of the baselines: the `local` client's own model, SCAFFOLD's c_i.
 LOCAL_MODEL_RECORD = "local-model"
 CONTROL_RECORD = "scaffold-ci"
 
 
-@app.train(mods=[attack_mod, spdp_mod])
+@app.train()
 def train(msg: Message, context: Context) -> Message:
     """Train the received global model on the local split for ``local-steps`` steps."""
     return _train_round(msg, context)
 
 
-@app.train(SCAFFOLD, mods=[spdp_mod])
+@app.train(SCAFFOLD)
 def train_scaffold(msg: Message, context: Context) -> Message:
     """SCAFFOLD: train with the correction ``c - c_i``; reply ``delta c_i`` too."""
     return _train_round(msg, context, scaffold=True)
 
 
-@app.train(LOCAL, mods=[spdp_mod])
+@app.train(LOCAL)
 def train_own_model(msg: Message, context: Context) -> Message:
     """The `local` baseline: train this client's own model, kept in ``context.state``."""
     return _train_round(msg, context, keep_local=True)

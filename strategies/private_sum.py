@@ -9,8 +9,9 @@ The wrapper sits between the run's reply validation and the configured strategy,
 ``DifferentialPrivacyClientSideFixedClipping`` does, and hands the inner strategy replies whose
 updates already carry the noise:
 
-- ``central`` (the server is trusted): the clients clip (``clients/spdp_mod.py``); the server
-  clips again (an honest client is never touched; a client that skipped it is), draws one
+- ``central`` (the server is trusted): the clients clip (``clients/guard.py``); the server
+  clips again at exactly ``C`` (an honest client is only touched by float rounding; a client
+  that skipped it is scaled to ``C``), draws one
   ``N(0, sigma^2 I)`` per key, and adds ``xi / n_k`` to each of the ``n_k`` replies that trained
   key ``k``. So the *sum* of the updates carries exactly one draw, whatever the inner strategy's
   denominator (Flower's FedAvg divides by all ``K`` replies, UMEDA's modality-aware mean by
@@ -29,7 +30,8 @@ private data sizes. The strategy's output must depend on the replies only throug
 update (FedAvg, FedProx, FedAdam, UMEDA with a linear kernel rule); then it is post-processing
 of the one Gaussian mechanism, and each client's privacy loss per round is that of noise
 multiplier ``sigma / C`` (no amplification by sampling is claimed: the sampling is seeded, not
-secret). The clients' metrics (examples, losses) are not covered, as in Flower's wrappers.
+secret). The clients' metrics carry no private value: the node's guard sends ``num-examples = 1``
+and drops the training loss (clients/guard.py).
 """
 
 from __future__ import annotations
@@ -170,11 +172,16 @@ class PrivateSum(StrategyWrapper):
         }
 
     def _clip(self, server_round: int, deltas: list[dict[str, np.ndarray]]) -> None:
+        """Scale every update above ``C`` to exactly ``C``, the bound the noise is calibrated to.
+
+        An honest client's clipped update comes back within float32 rounding of ``C``
+        (``CLIP_ROUNDING``); only updates above that are reported.
+        """
         clipped = 0
         for delta in deltas:
             norm = math.sqrt(sum(float(np.vdot(d, d)) for d in delta.values()))
-            if norm > self.clip * (1 + CLIP_ROUNDING):
-                clipped += 1
+            if norm > self.clip:
+                clipped += norm > self.clip * (1 + CLIP_ROUNDING)
                 for key in delta:
                     delta[key] *= self.clip / norm
         if clipped:

@@ -235,9 +235,16 @@ def build_strategy(cfg: UmedaConfig) -> Strategy:
     ``privacy.mechanism`` ``central`` or ``distributed`` in
     :class:`~strategies.private_sum.PrivateSum` around that.
     """
+    spec = cfg.strategy.strip()
+    _require(
+        cfg.privacy.mechanism == "none" or spec not in OWN_UPLOAD_STRATEGIES,
+        "privacy.mechanism",
+        f"strategy {spec!r} uploads what DP does not cover (SCAFFOLD's control variates, a "
+        "client's own model, the union of every partition's data), and every node refuses "
+        "its routes under DP; use privacy.mechanism='none' or a strategy that averages one model",
+    )
     strategy = _build(cfg)
     robust = robust_rule(cfg)
-    spec = cfg.strategy.strip()
     if robust is not None and not isinstance(strategy, UmedaStrategy):
         _require(
             spec not in OWN_UPLOAD_STRATEGIES,

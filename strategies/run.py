@@ -15,7 +15,14 @@ theirs. Around each call it applies, always in this order:
    replies that pass, sorted by partition id so that float sums do not depend on arrival
    order;
 5. metering: how long the inner aggregation took, its metrics and every client's entry go
-   into the round's :class:`~umeda_flwr.metering.RoundLog`.
+   into the round's :class:`~umeda_flwr.metering.RoundLog`;
+6. under DP (a :class:`~umeda_flwr.privacy.ledger.RunTally`): every client sent a train
+   message has released, so the tally counts it, whether or not its reply comes back, and the
+   round reports the worst and the median epsilon over every client that has released in the
+   run; each train message names the run for the nodes' ledgers and says how many replies
+   each earlier round aggregated; and the clients are not asked to evaluate (their scores
+   are measured on their private held-out splits, which the nodes refuse under DP: the
+   server's own held-out set scores the global model every round).
 
 The inner strategy is untouched, so a user's strategy runs exactly as it would alone; its
 server state (``state_dict``) is its own and checkpoints save it (umeda_flwr/checkpoint.py).
@@ -34,7 +41,9 @@ from flwr.serverapp import Grid
 from flwr.serverapp.strategy import Strategy
 
 from strategies.validation import MISSING, Drop, ReplyRules, ReplyValidator
+from umeda_flwr.messages import LEDGER_RUN, SUM_REPLIED
 from umeda_flwr.metering import RoundLog
+from umeda_flwr.privacy.ledger import RunTally
 from umeda_flwr.sampling import sampling_seed
 
 
@@ -59,7 +68,12 @@ class RunStrategy(Strategy):
     round_log : RoundLog, optional
         Where the round's observations go; a fresh one if None.
     partitions : mapping of int to int, optional
-        Node ID -> partition ID, to name dropped replies by partition (``ReplyValidator``).
+        Node ID -> partition ID, to name dropped replies by partition (``ReplyValidator``)
+        and the clients of the privacy tally.
+    tally : RunTally, optional
+        The run's privacy tally (DP on); None without DP.
+    ledger_run : str
+        The name the nodes' ledgers file this run's releases under (the run folder's).
 
     """
 
@@ -74,6 +88,8 @@ class RunStrategy(Strategy):
         offset: int = 0,
         round_log: RoundLog | None = None,
         partitions: Mapping[int, int] | None = None,
+        tally: RunTally | None = None,
+        ledger_run: str = "",
     ) -> None:
         super().__init__()
         if not isinstance(strategy, Strategy):
@@ -90,6 +106,9 @@ class RunStrategy(Strategy):
         self.evaluate_every = evaluate_every
         self.offset = offset
         self.round_log = RoundLog() if round_log is None else round_log
+        self.partitions = dict(partitions or {})
+        self.tally = tally
+        self.ledger_run = ledger_run
         self.validator = ReplyValidator(
             ReplyRules() if rules is None else rules,
             arrayrecord_key=getattr(strategy, "arrayrecord_key", "arrays"),
@@ -115,6 +134,10 @@ class RunStrategy(Strategy):
         log(INFO, "\t│\t├── Sampling seed: %d", self.seed)
         log(INFO, "\t│\t└── Reply validation: %s", self.validator.rules.describe())
         self.strategy.summary()
+        announce = getattr(self.strategy, "announce_groups", None)
+        if callable(announce) and self.partitions:
+            pids = sorted(set(self.partitions.values()))
+            announce(pids, pids[-1] + 1)  # a robust rule names the groups too small for it
 
     def configure_train(
         self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid
@@ -122,7 +145,16 @@ class RunStrategy(Strategy):
         """Reseed the sampler, let the inner strategy configure, remember what was sent."""
         run_round = server_round + self.offset
         random.seed(sampling_seed(self.seed, "train", run_round))
-        messages = self.strategy.configure_train(run_round, arrays, config, grid)
+        messages = list(self.strategy.configure_train(run_round, arrays, config, grid))
+        if self.tally is not None:
+            replied = self.tally.replies()
+            counts = [replied.get(r, 0) for r in range(1, run_round)]
+            for message in messages:
+                message.content["config"][LEDGER_RUN] = self.ledger_run
+                if counts:  # a ConfigRecord holds no empty list
+                    message.content["config"][SUM_REPLIED] = counts
+            self.tally.sent(run_round, [self._client(m.metadata.dst_node_id) for m in messages])
+            self._report(run_round)
         return self.validator.expect("train", messages)
 
     def aggregate_train(
@@ -132,6 +164,9 @@ class RunStrategy(Strategy):
         run_round = server_round + self.offset
         replies = list(replies)
         valid = self.validator.filter(run_round, "train", replies)
+        if self.tally is not None:
+            self.tally.replied(run_round, len(valid))
+            self._report(run_round)
         needed = self.validator.rules.min_valid_replies
         if len(valid) < needed:
             asked = len(replies) + sum(d.kind == MISSING for d in self.validator.drops)
@@ -156,7 +191,7 @@ class RunStrategy(Strategy):
     ) -> Iterable[Message]:
         """The inner strategy's evaluate messages in an evaluating round, else none."""
         run_round = server_round + self.offset
-        if not self.evaluates(run_round):
+        if not self.evaluates(run_round) or self.tally is not None:
             return []
         random.seed(sampling_seed(self.seed, "evaluate", run_round))
         messages = self.strategy.configure_evaluate(run_round, arrays, config, grid)
@@ -176,6 +211,15 @@ class RunStrategy(Strategy):
         metrics = self.strategy.aggregate_evaluate(run_round, valid)
         self.round_log.record_evaluate(valid, metrics)
         return metrics
+
+    def _client(self, node_id: int) -> str:
+        """A client's name in the privacy tally: its partition, else its node."""
+        pid = self.partitions.get(node_id)
+        return f"partition {pid}" if pid is not None else f"node {node_id}"
+
+    def _report(self, run_round: int) -> None:
+        assert self.tally is not None
+        self.round_log.privacy = {**self.tally.report(), **self.tally.round_entry(run_round)}
 
     def _record_drop(self, drop: Drop) -> None:
         self.round_log.failures.append(str(drop))

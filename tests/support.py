@@ -38,6 +38,7 @@ __all__ = [
     "flwr_environment",
     "flwr_run",
     "free_port",
+    "message_metadata",
     "pids_mentioning",
     "reply_metadata",
     "stop_processes_mentioning",
@@ -100,6 +101,21 @@ def reply_metadata(node_id: int, message_type: str = "train") -> Metadata:
         group_id="1",
         created_at=0.0,
         ttl=60.0,
+        message_type=message_type,
+    )
+
+
+def message_metadata(server_round: int, message_type: str = "train") -> Metadata:
+    """Metadata of a mock message from the server to node 5 in round ``server_round``."""
+    return Metadata(
+        run_id=1,
+        message_id=f"r{server_round}",
+        src_node_id=0,
+        dst_node_id=5,
+        reply_to_message_id="",
+        group_id=str(server_round),
+        created_at=0.0,
+        ttl=600.0,
         message_type=message_type,
     )
 

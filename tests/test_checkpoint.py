@@ -17,7 +17,7 @@ from flwr.app import Context, MessageType, RecordDict
 from flwr.serverapp.strategy import FedAdam
 from flwr.supercore.task_identity import TaskIdentity
 
-from clients import client_app, spdp_mod
+from clients import client_app, guard
 from strategies.baselines import FedAdamSameDtypes, FedAvgMSameDtypes, FedYogiSameDtypes
 from strategies.run import RunStrategy
 from tests.support import LocalGrid
@@ -237,17 +237,19 @@ def test_prior_releases_count_train_replies_with_epsilon():
 
 
 def test_client_starts_its_ledger_from_the_servers_release_count():
-    # Prepare: a fresh client context and a train message that says partition 0 released 3x.
+    # Prepare: a fresh client context (no ledger-dir) and a train message that says
+    # partition 0 released 3x.
     config = run_config(**{"privacy.mechanism": "spdp", "privacy.test-seed": 1})
     grid = LocalGrid(config, 1, client_app.app)
     cfg = UmedaConfig.from_run_config(config)
-    ledger = spdp_mod._ledger(
-        grid.contexts[1000], cfg, RecordDict({"c": _cfg_record({PRIOR_RELEASES: [3]})})["c"], 0
-    )
+    calibration = guard._calibration(cfg)
+    prior = RecordDict({"c": _cfg_record({PRIOR_RELEASES: [3]})})["c"]
+    context = grid.contexts[1000]
+    ledger = guard._open_ledger({}, context, 0, "run", prior, calibration)
     # Assert
-    assert ledger.releases == 3
-    fresh = spdp_mod._ledger(grid.contexts[1000], cfg, _cfg_record({}), 0)
-    assert fresh.releases == 0
+    assert ledger.count("run") == 3
+    fresh = guard._open_ledger({}, context, 0, "run", _cfg_record({}), calibration)
+    assert fresh.count() == 0
 
 
 def _cfg_record(d):

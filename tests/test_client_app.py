@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 import torch
-from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MessageType, Metadata, RecordDict
+from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MessageType, RecordDict
 
 from clients import client_app
+from tests.support import message_metadata
 from tests.test_config import pyproject_run_config
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.motion import ACTIONS
@@ -37,17 +38,7 @@ def _message(cfg, server_round):
             "config": ConfigRecord({"server-round": server_round}),
         }
     )
-    metadata = Metadata(
-        run_id=1,
-        message_id=f"r{server_round}",
-        src_node_id=0,
-        dst_node_id=5,
-        reply_to_message_id="",
-        group_id=str(server_round),
-        created_at=0.0,
-        ttl=600.0,
-        message_type=MessageType.TRAIN,
-    )
+    metadata = message_metadata(server_round, MessageType.TRAIN)
     return Message(content=content, metadata=metadata), model.state_dict()
 
 

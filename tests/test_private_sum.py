@@ -10,7 +10,7 @@ from flwr.app import Array, ArrayRecord, ConfigRecord, MessageType
 from flwr.serverapp.strategy import FedAvg, FedProx
 from flwr.supercore.task_identity import TaskIdentity
 
-from clients.spdp_mod import privatized_state
+from clients.guard import privatized_state
 from strategies import build_strategy
 from strategies.private_sum import PrivateSum
 from strategies.umeda import UmedaStrategy

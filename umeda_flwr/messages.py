@@ -34,6 +34,12 @@ UNION_STEPS = "union-steps"
 PRIOR_RELEASES = "privacy-prior-releases"
 # How many clients a round's noise on the sum is shared by (privacy.mechanism 'distributed').
 SUM_CLIENTS = "privacy-sum-clients"
+# How many replies each earlier round aggregated (index i is round i + 1; 0 unknown), so a
+# node's ledger records the weaker noise on the sum when fewer replied than were asked.
+SUM_REPLIED = "privacy-sum-replied"
+# The run a release belongs to in a node's ledger: the run folder's name, which a resumed
+# run keeps (its Flower run ID is new).
+LEDGER_RUN = "privacy-ledger-run"
 
 # Metric prefix of a local model's scores on the global held-out set.
 GLOBAL_PREFIX = "global-"
@@ -45,3 +51,5 @@ PARTITION_RECORD = "partition"
 # Error codes of a refused reply.
 BUDGET_EXHAUSTED = 9001
 DATA_UNUSABLE = 9002
+POLICY_REFUSED = 9003  # the node's privacy policy refuses what the run asks (names the key)
+PRIVATE_ROUTE = 9004  # a route DP does not cover, refused under privacy.mechanism

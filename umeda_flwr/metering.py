@@ -58,13 +58,17 @@ class RoundLog:
     federated: dict[str, Any] = field(default_factory=dict)
     clients: list[dict[str, Any]] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
+    #: The run's privacy tally after this round (strategies/run.py), under DP.
+    privacy: dict[str, Any] | None = None
 
     def flush(self) -> dict[str, Any]:
         """Hand over the round's observations as a flat dict and start a new round."""
         spent = [c["epsilon"] for c in self.clients if c["phase"] == "train" and "epsilon" in c]
+        # The server's tally covers every client that released in the run; without one, the
+        # worst epsilon the round's repliers report.
+        privacy = self.privacy or {"epsilon": max(spent) if spent else None}
         out = {
-            # The worst client's cumulative epsilon (each client accounts its own releases).
-            "epsilon": max(spent) if spent else None,
+            **privacy,
             "bytes_up": self.bytes_up,
             "bytes_down": self.bytes_down,
             "aggregate_s": self.aggregate_s,

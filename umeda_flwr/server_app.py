@@ -36,6 +36,7 @@ from umeda_flwr.grid import PromptGrid
 from umeda_flwr.metering import MeteredGrid, RoundLog, folder_mb, process_rss_mb
 from umeda_flwr.nn.model import build_model, feature_seed, kernel_keys, trainable_keys
 from umeda_flwr.privacy.accounting import exact_epsilon, run_calibration
+from umeda_flwr.privacy.ledger import RunTally
 from umeda_flwr.privacy.spdp import mean_noise_ratio, scope_warning
 from umeda_flwr.results import RunRecorder, create_run_dir
 from umeda_flwr.sampling import PartitionOrderedGrid, query_partitions
@@ -72,6 +73,7 @@ def main(grid: Grid, context: Context) -> None:
     layout = run_layout(cfg, model)
     reference = state if layout is None else layout.reference(numpy_state(state))
     rules = rules_from_config(cfg, reference, kernel_keys(state))
+    tally = run_tally(cfg, run.recorder.rounds)
     result = RunStrategy(
         strategy,
         num_rounds=cfg.num_server_rounds,
@@ -81,6 +83,8 @@ def main(grid: Grid, context: Context) -> None:
         offset=run.done,
         round_log=round_log,
         partitions=partitions,
+        tally=tally,
+        ledger_run=run.recorder.run_dir.name,
     ).start(
         grid=metered_grid(grid, cfg, round_log, partitions),
         initial_arrays=run.initial,
@@ -144,6 +148,16 @@ class RunStart:
             offset=self.done,
             snapshot_every=self.cfg.snapshot_every,
         )
+
+
+def run_tally(cfg: UmedaConfig, rounds: list[dict[str, Any]]) -> RunTally | None:
+    """The server's privacy tally under DP (restored from a resumed run's rounds), else None."""
+    p = cfg.privacy
+    if p.mechanism == "none":
+        return None
+    tally = RunTally(p.mechanism, run_calibration(cfg).noise_multiplier, p.delta)
+    tally.restore(rounds)
+    return tally
 
 
 def metered_grid(
@@ -363,7 +377,14 @@ def format_round(entry: dict[str, Any], num_rounds: int) -> str:
         + (
             ""
             if entry.get("epsilon") is None
-            else f" | epsilon {entry['epsilon']:.2f} (worst client, cumulative)"
+            else f" | epsilon {entry['epsilon']:.2f} (worst client, cumulative"
+            + (
+                ""
+                if entry.get("epsilon_median") is None
+                else f"; median {entry['epsilon_median']:.2f} of "
+                f"{entry['released_clients']} that released"
+            )
+            + ")"
         )
     )
 

@@ -193,7 +193,7 @@ def _received_state(run: Any, server_round: int) -> dict[str, Any]:
 
 def _privatized(cfg, mechanism, epsilon, received, sent, keys, stream, *, clients):
     """``sent`` after ``mechanism`` at ``epsilon`` (the run's calibration, seeded by the run)."""
-    from clients.spdp_mod import privatized_state
+    from clients.guard import privatized_state
     from umeda_flwr.privacy.accounting import run_calibration
 
     test_seed = cfg.privacy.test_seed if cfg.privacy.test_seed >= 0 else cfg.seed

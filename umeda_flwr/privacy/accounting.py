@@ -185,7 +185,7 @@ def exact_epsilon(*, noise_multiplier: float, releases: int, delta: float) -> fl
     _check_positive("noise_multiplier", noise_multiplier)
     _check_count("releases", releases, minimum=0)
     _check_delta(delta)
-    return _composed_epsilon([(noise_multiplier, releases)], delta)
+    return composed_epsilon([(noise_multiplier, releases)], delta)
 
 
 def total_budget_noise_multiplier(*, epsilon: float, delta: float, releases: int) -> float:
@@ -413,7 +413,7 @@ class ClientAccountant:
 
     def epsilon_spent(self) -> float:
         """Epsilon of the releases so far, composed exactly (0 before any)."""
-        return _composed_epsilon(self._events(), self.calibration.delta)
+        return composed_epsilon(self._events(), self.calibration.delta)
 
     def epsilon_spent_rdp(self) -> float:
         """The same by RDP (Flower's accountant), the looser cross-check."""
@@ -426,7 +426,7 @@ class ClientAccountant:
         if self.budget is None:
             return False
         # Decided on delta at the budget, as the calibration was: no epsilon rounding enters.
-        after = _composed_multiplier([*self._events(), (self.calibration.noise_multiplier, 1)])
+        after = composed_multiplier([*self._events(), (self.calibration.noise_multiplier, 1)])
         return gaussian_delta(sigma=after, epsilon=self.budget) > self.calibration.delta
 
     def spend(self) -> float:
@@ -487,19 +487,19 @@ class ClientAccountant:
         return [(c["event"]["noise_multiplier"], c["count"]) for c in compositions]
 
 
-def _composed_multiplier(events: Iterable[tuple[float, int]]) -> float:
+def composed_multiplier(events: Iterable[tuple[float, int]]) -> float:
     """The one Gaussian mechanism's multiplier, ``(sum count / z_i^2)^(-1/2)``; inf for none."""
     precision = sum(count / multiplier**2 for multiplier, count in events)
     return precision**-0.5 if precision > 0 else math.inf
 
 
-def _composed_epsilon(events: Iterable[tuple[float, int]], delta: float) -> float:
+def composed_epsilon(events: Iterable[tuple[float, int]], delta: float) -> float:
     """Epsilon at ``delta`` of Gaussian releases given as (noise multiplier, count) pairs.
 
     They compose to one Gaussian mechanism with ``1 / z^2 = sum count / z_i^2``; the epsilon
     from dp-accounting's root find is rounded up until the exact delta formula holds.
     """
-    multiplier = _composed_multiplier(events)
+    multiplier = composed_multiplier(events)
     if multiplier == math.inf:
         return 0.0
     root = float(_gaussian_mechanism().get_epsilon_gaussian(multiplier, delta, tol=1e-13))
