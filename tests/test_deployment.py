@@ -26,8 +26,17 @@ from tests.support import FLWR, SMALL_RUN, app_dir, stop_processes_mentioning
 from umeda_flwr.config import CHECKPOINT_FILE
 from umeda_flwr.deploy import flower_config
 from umeda_flwr.deploy.certs import make_node_keys
-from umeda_flwr.deploy.local import Deployment, restart_superlink, start_local, stop_local
+from clients.guard import ledger_path
+from umeda_flwr.deploy.local import (
+    Deployment,
+    node_ledger_dir,
+    restart_superlink,
+    restart_supernode,
+    start_local,
+    stop_local,
+)
 from umeda_flwr.deploy.processes import kill_tree, stop
+from umeda_flwr.privacy.ledger import NodeLedger
 
 pytestmark = pytest.mark.deployment
 
@@ -87,7 +96,8 @@ def two_rounds(deployment, tmp_path_factory):
 
 def _run_command(out: Path, run_name: str, extra: str = "") -> list[str]:
     """`flwr run . <connection>`, the run config given as a TOML file (as conf/*.toml are)."""
-    overrides = parse_config_args([f"{SMALL_RUN} output-dir='{out}' run-name='{run_name}' {extra}"])
+    overrides = parse_config_args([f"{SMALL_RUN} output-dir='{out}' run-name='{run_name}'"])
+    overrides.update(parse_config_args([extra]))  # ``extra`` may override SMALL_RUN's keys
     config_file = out / f"{run_name}.toml"
     config_file.write_text(tomli_w.dumps(overrides))
     return [
@@ -245,6 +255,40 @@ def test_a_crashed_superlink_restarts_and_the_run_resumes_to_the_same_result(
 def _tail_since_restart(deployment: Deployment) -> str:
     text = _log(deployment.process("superlink"))
     return text[text.rfind("Uvicorn running on") :]
+
+
+def test_a_restarted_supernode_keeps_its_privacy_ledger(deployment: Deployment, tmp_path):
+    # Prepare: a DP run of 4 rounds; supernode-0 keeps its ledger in its node folder.
+    ledger_file = ledger_path(node_ledger_dir(deployment.workdir / "supernode-0"), 0)
+    before = NodeLedger.open(ledger_file).count()
+    node_id = deployment.node_ids["supernode-0"]
+    cmd = _run_command(tmp_path, "ledger", "num-server-rounds=4 privacy.mechanism='spdp'")
+    output = tmp_path / "flwr-run.log"
+    with output.open("w") as out:
+        run = subprocess.Popen(cmd, env=deployment.client_env(), stdout=out, stderr=out)
+    try:
+        deadline = time.monotonic() + 300
+        while NodeLedger.open(ledger_file).count() == before:  # its round-1 release
+            assert run.poll() is None, output.read_text()
+            assert time.monotonic() < deadline, "supernode-0 recorded no release"
+            time.sleep(0.2)
+        # Execute: the edge box reboots (Flower keeps node state in memory only).
+        stop([deployment.process("supernode-0")])
+        assert restart_supernode(deployment, "supernode-0", timeout=180) == node_id
+        run.wait(timeout=500)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    log = output.read_text()
+    assert run.returncode == 0, log
+    # Assert: the ledger holds the release from before the restart and those after it, all
+    # filed under the run folder's name.
+    releases = [r for r in NodeLedger.open(ledger_file).releases if r.run == "ledger"]
+    rounds = [r.round for r in releases]
+    assert rounds[0] == 1 and len(rounds) >= 2 and max(rounds) >= 3, (rounds, log)
+    results = _results(tmp_path, "ledger", log)
+    assert results["final"]["epsilon"] >= results["rounds"][1]["epsilon"] > 0
 
 
 def test_a_supernode_killed_mid_round_does_not_stop_the_run(deployment: Deployment, tmp_path):

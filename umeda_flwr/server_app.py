@@ -46,6 +46,7 @@ from umeda_flwr.upload import numpy_state, run_layout
 
 app = ServerApp()
 GLOBAL_METRICS = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
+PRIVACY_TOTALS = ("epsilon", "epsilon_median", "released_clients")
 
 
 @app.main()
@@ -188,6 +189,8 @@ def final_results(
     return {
         **{k: last[k] for k in GLOBAL_METRICS},
         **{k: v for k, v in last.items() if k.startswith("fed_")},
+        # Under DP: the worst and the median epsilon over every client that released.
+        **{k: last[k] for k in PRIVACY_TOTALS if last.get(k) is not None},
         **report["overall"],
         "profiles": report["profiles"],
         "rounds": cfg.num_server_rounds,
@@ -213,6 +216,14 @@ def log_done(final: dict[str, Any], run_dir: Path) -> None:
         final["top1"],
         run_dir,
     )
+    if final.get("epsilon") is not None:
+        log(
+            INFO,
+            "Privacy: epsilon %.3g for the worst of the %d clients that released (median %.3g)",
+            final["epsilon"],
+            final["released_clients"],
+            final["epsilon_median"],
+        )
 
 
 def load_initial_model(model: torch.nn.Module, path: Path) -> None:

@@ -12,6 +12,10 @@ app on it. :func:`stop_local` stops exactly the recorded processes.
 Runtime dependency installation is switched off on every process
 (``FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION=1``): the ServerApp and ClientApps run in
 this Python environment instead of a fresh ``uv`` environment per run.
+
+Each SuperNode's node config names its privacy ledger's directory (``ledger-dir``, under the
+node's folder), so the ledger outlives the SuperNode process: :func:`restart_supernode`
+starts a stopped node again under its old key and ID, and its ledger goes on.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from pathlib import Path
 
 from umeda_flwr.deploy import certs, flower_config
 from umeda_flwr.deploy.processes import ProcessRecord, free_port, start, stop
+from umeda_flwr.privacy.policy import LEDGER_DIR_KEY
 
 STATE_FILE = "deployment.json"
 DEFAULT_CONNECTION = "umeda-local"
@@ -309,7 +314,10 @@ def _start_all(deployment: Deployment, port: int, timeout: float) -> None:
         started.append(
             deployment.add_supernode(
                 f"supernode-{i}",
-                node_config=f"partition-id={i} num-partitions={n}",
+                node_config=(
+                    f"partition-id={i} num-partitions={n} "
+                    f"{LEDGER_DIR_KEY}='{node_ledger_dir(deployment.workdir / f'supernode-{i}')}'"
+                ),
                 private_key=keys[i].private_key if keys else None,
             )
         )
@@ -318,6 +326,57 @@ def _start_all(deployment: Deployment, port: int, timeout: float) -> None:
         deployment.node_ids[record.name] = node_id
     deployment.save()
     _confirm_online(deployment, timeout)
+
+
+def node_ledger_dir(home: Path) -> Path:
+    """The privacy ledger's directory of the SuperNode whose folder is ``home``."""
+    return Path(home).resolve() / "privacy"
+
+
+def restart_supernode(deployment: Deployment, name: str, *, timeout: float = 120.0) -> int:
+    """Start SuperNode ``name`` again, as recorded, after it stopped or crashed.
+
+    The same command line: the same node key (SuperNode authentication gives it its old
+    node ID), node config and ledger directory, so its privacy ledger goes on where it
+    stopped. A node that crashed is refused by the SuperLink until its heartbeats lapse
+    (about 60 s in flwr 1.42), so the start is retried until ``timeout``; one stopped
+    cleanly (SIGTERM) comes back at once. Returns the node ID once the SuperLink lists it
+    online.
+
+    Raises
+    ------
+    DeploymentError
+        If the SuperNode still runs, or does not come back online in time.
+
+    """
+    old = deployment.process(name)
+    if old.is_running():
+        raise DeploymentError(f"{name} (pid {old.pid}) is still running; stop it first")
+    home = deployment.workdir / name
+    log = Path(old.log)
+    deadline = time.monotonic() + timeout
+    while True:
+        offset = len(log.read_text(errors="replace")) if log.exists() else 0
+        deployment.processes.remove(old)
+        record, proc = start(name, old.cmdline, log=log, env=_env(home), cwd=home)
+        deployment.processes.append(record)
+        deployment.save()
+        try:
+            node_id = wait_for_supernode(
+                record, proc, max(deadline - time.monotonic(), 1.0), offset
+            )
+            break
+        except DeploymentError:
+            # After a crash the SuperLink holds the node online until its heartbeats lapse
+            # (2 x 30 s in flwr 1.42) and refuses to activate it again before: retry.
+            if proc.poll() is None or time.monotonic() > deadline - 2.0:
+                raise
+            old = record
+            time.sleep(2.0)
+    deployment.node_ids[name] = node_id
+    deployment.save()
+    _confirm_online(deployment, timeout, names=[name])
+    return node_id
 
 
 def restart_superlink(deployment: Deployment, *, timeout: float = 120.0) -> ProcessRecord:
@@ -385,12 +444,18 @@ def _start_superlink(
     return record
 
 
-def wait_for_supernode(record: ProcessRecord, proc: subprocess.Popen, timeout: float) -> int:
-    """Wait until a SuperNode is connected (its log names its node id); return the id."""
+def wait_for_supernode(
+    record: ProcessRecord, proc: subprocess.Popen, timeout: float, offset: int = 0
+) -> int:
+    """Wait until a SuperNode is connected (its log names its node id); return the id.
+
+    ``offset``: where this process's part of the log starts (a restart appends to it).
+    """
     deadline = time.monotonic() + timeout
     log = Path(record.log)
     while True:
-        match = _NODE_ID.search(log.read_text(errors="replace")) if log.exists() else None
+        text = log.read_text(errors="replace")[offset:] if log.exists() else ""
+        match = _NODE_ID.search(text)
         if match:
             return int(match.group(1))
         if proc.poll() is not None:
