@@ -22,11 +22,11 @@ import pytest
 import tomli_w
 from flwr.common.config import parse_config_args
 
+from clients.guard import ledger_path
 from tests.support import FLWR, SMALL_RUN, app_dir, stop_processes_mentioning
 from umeda_flwr.config import CHECKPOINT_FILE
 from umeda_flwr.deploy import flower_config
 from umeda_flwr.deploy.certs import make_node_keys
-from clients.guard import ledger_path
 from umeda_flwr.deploy.local import (
     Deployment,
     node_ledger_dir,
@@ -109,6 +109,30 @@ def _run_command(out: Path, run_name: str, extra: str = "") -> list[str]:
         "--run-config",
         str(config_file),
     ]
+
+
+@contextmanager
+def _background_run(
+    cmd: list[str], deployment: Deployment, output: Path
+) -> Iterator[subprocess.Popen]:
+    """``cmd`` running in the background, its output in ``output``; killed if still running."""
+    with output.open("w") as out:
+        run = subprocess.Popen(cmd, env=deployment.client_env(), stdout=out, stderr=out)
+    try:
+        yield run
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+
+
+def _wait_while(condition, run: subprocess.Popen, output: Path, failure: str) -> None:
+    """Poll ``condition`` until it is false; fail if the run ends or 300 s pass first."""
+    deadline = time.monotonic() + 300
+    while condition():
+        assert run.poll() is None, output.read_text()
+        assert time.monotonic() < deadline, failure
+        time.sleep(0.2)
 
 
 def _log(record) -> str:
@@ -264,22 +288,17 @@ def test_a_restarted_supernode_keeps_its_privacy_ledger(deployment: Deployment, 
     node_id = deployment.node_ids["supernode-0"]
     cmd = _run_command(tmp_path, "ledger", "num-server-rounds=4 privacy.mechanism='spdp'")
     output = tmp_path / "flwr-run.log"
-    with output.open("w") as out:
-        run = subprocess.Popen(cmd, env=deployment.client_env(), stdout=out, stderr=out)
-    try:
-        deadline = time.monotonic() + 300
-        while NodeLedger.open(ledger_file).count() == before:  # its round-1 release
-            assert run.poll() is None, output.read_text()
-            assert time.monotonic() < deadline, "supernode-0 recorded no release"
-            time.sleep(0.2)
+    with _background_run(cmd, deployment, output) as run:
+        _wait_while(
+            lambda: NodeLedger.open(ledger_file).count() == before,  # its round-1 release
+            run,
+            output,
+            "supernode-0 recorded no release",
+        )
         # Execute: the edge box reboots (Flower keeps node state in memory only).
         stop([deployment.process("supernode-0")])
         assert restart_supernode(deployment, "supernode-0", timeout=180) == node_id
         run.wait(timeout=500)
-    finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
     log = output.read_text()
     assert run.returncode == 0, log
     # Assert: the ledger holds the release from before the restart and those after it, all
@@ -297,24 +316,19 @@ def test_a_supernode_killed_mid_round_does_not_stop_the_run(deployment: Deployme
     already = _log(victim).count("Receiving: train message")
     cmd = _run_command(tmp_path, "killed", "fraction-evaluate=0.0")
     output = tmp_path / "flwr-run.log"
-    with output.open("w") as out:
-        run = subprocess.Popen(cmd, env=deployment.client_env(), stdout=out, stderr=out)
-    try:
-        deadline = time.monotonic() + 300
-        while _log(victim).count("Receiving: train message") == already:
-            assert run.poll() is None, output.read_text()
-            assert time.monotonic() < deadline, "supernode-2 never received its train message"
-            time.sleep(0.2)
+    with _background_run(cmd, deployment, output) as run:
+        _wait_while(
+            lambda: _log(victim).count("Receiving: train message") == already,
+            run,
+            output,
+            "supernode-2 never received its train message",
+        )
         # The node (and its ClientApp) dies while it trains, before it can reply. The
         # SuperLink notices the missing heartbeats (2 x 30 s in flwr 1.42) and answers the
         # pending message with a "Node Unavailable" error reply.
         kill_tree(victim)
         assert not victim.is_running()
         run.wait(timeout=400)
-    finally:
-        if run.poll() is None:
-            run.kill()
-            run.wait()
     log = output.read_text()
     assert run.returncode == 0, log
     # Flower's error reply for a dead node comes from the SuperLink (src node 1), so the
