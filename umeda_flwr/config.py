@@ -468,12 +468,15 @@ class AttackConfig:
     """Hostile clients for robustness tests (run-config prefix ``attack.``; clients/attack.py).
 
     ``kind``: what the hostile clients do (``none``: nobody is hostile); ``clients``: how many
-    are hostile, the partitions with the highest IDs; ``scale``: ``sign-flip`` sends
-    ``-scale`` times the honest update.
+    are hostile, the partitions with the highest IDs; ``partitions``: the hostile partition
+    IDs instead, comma-separated (e.g. ``"6,10,11"``: one each of A-wifi, B and C of 12
+    clients, where the three highest IDs are A-lidar, B and C); ``scale``: ``sign-flip``
+    sends ``-scale`` times the honest update.
     """
 
     kind: str = "none"
     clients: int = 0
+    partitions: str = ""
     scale: float = 1.0
 
     def __post_init__(self) -> None:
@@ -485,10 +488,34 @@ class AttackConfig:
             "'duplicate' needs at least 2 hostile clients (pairs send the same update)",
         )
         _check(self.scale > 0.0, "attack.scale", f"must be > 0, got {self.scale}")
+        _check(
+            all(p.strip().isdigit() for p in self.partitions.split(",")) or not self.partitions,
+            "attack.partitions",
+            f"must be comma-separated partition IDs, got {self.partitions!r}",
+        )
+        _check(
+            not (self.partitions and self.clients),
+            "attack.partitions",
+            "set attack.clients or attack.partitions, not both",
+        )
+        _check(
+            not (self.partitions and self.kind == "duplicate"),
+            "attack.partitions",
+            "'duplicate' pairs the attack.clients highest partitions; it takes no partitions",
+        )
+
+    @property
+    def partition_ids(self) -> frozenset[int]:
+        """The partitions named by ``partitions`` (empty when it is not set)."""
+        return frozenset(int(p) for p in self.partitions.split(",") if p.strip())
 
     def hostile(self, partition_id: int, num_partitions: int) -> bool:
         """Whether partition ``partition_id`` of ``num_partitions`` is hostile."""
-        return self.kind != "none" and partition_id >= num_partitions - self.clients
+        if self.kind == "none":
+            return False
+        if self.partitions:
+            return partition_id in self.partition_ids
+        return partition_id >= num_partitions - self.clients
 
 
 @dataclass(frozen=True)

@@ -249,6 +249,10 @@ KEY_HELP: dict[str, str] = {
         "`label-flip`, `free-rider` or `duplicate` (pairs send the same update)"
     ),
     "attack.clients": "how many partitions are hostile: those with the highest IDs",
+    "attack.partitions": (
+        "the hostile partition IDs instead of `attack.clients`, comma-separated (`\"6,10,11\"`: "
+        "one each of A-wifi, B and C of 12 clients; not with `duplicate`)"
+    ),
     "attack.scale": "`sign-flip` sends `-scale` times the honest update",
 }
 
