@@ -24,14 +24,20 @@ from strategies.baselines import (
     ScaffoldStrategy,
 )
 from strategies.private_sum import PrivateSum
-from strategies.robust import Robust, RobustReplies
+from strategies.robust import GroupPlanner, Robust, RobustReplies
 from strategies.umeda import UmedaStrategy
 from strategies.upload import CompactUpload
 from umeda_flwr.aggregation import ServerMomentum
 from umeda_flwr.config import SUM_MECHANISMS, ConfigError, UmedaConfig
-from umeda_flwr.data.federation import num_actions
+from umeda_flwr.data.federation import client_modalities, num_actions
 from umeda_flwr.diffusion.diffgno import DiffGNOAggregator
-from umeda_flwr.nn.model import build_model, kernel_keys, locator_keys
+from umeda_flwr.nn.model import (
+    build_model,
+    kernel_keys,
+    locator_keys,
+    trainable_keys,
+    trained_keys,
+)
 from umeda_flwr.privacy.accounting import run_calibration
 from umeda_flwr.upload import run_layout
 
@@ -83,6 +89,7 @@ def _umeda(cfg: UmedaConfig) -> Strategy:
         aggregator=aggregator,
         robust=robust_rule(cfg),
         momentum=locator_momentum(cfg, state_keys),
+        planner=None if cfg.aggregation.robust == "none" else group_planner(cfg),
         **sampling_kwargs(cfg),
     )
 
@@ -190,6 +197,19 @@ def robust_rule(cfg: UmedaConfig) -> Robust | None:
     return None if a.robust == "none" else Robust(a.robust, hostile=a.hostile, trim=a.trim)
 
 
+def group_planner(cfg: UmedaConfig) -> GroupPlanner:
+    """The keys each partition will train, from its sensors (``Robust.announce``'s groups)."""
+    model = build_model(cfg.model, num_actions=num_actions(cfg))
+    state_keys = list(model.state_dict())
+    trainable = set(trainable_keys(model, cfg.privacy.trainable))
+
+    def planner(partition_id: int, num_partitions: int) -> set[str]:
+        modalities = client_modalities(cfg, partition_id, num_partitions)
+        return {k for k in trained_keys(state_keys, modalities) if k in trainable}
+
+    return planner
+
+
 def _require(ok: bool, key: str, message: str) -> None:
     # An ablation's name states its setting; a run config that contradicts it is a mistake.
     if not ok:
@@ -252,7 +272,7 @@ def build_strategy(cfg: UmedaConfig) -> Strategy:
             f"strategy {spec!r} does not average one model; aggregation.robust applies to "
             "the strategies that do",
         )
-        strategy = RobustReplies(strategy, robust=robust)
+        strategy = RobustReplies(strategy, robust=robust, planner=group_planner(cfg))
     layout = run_layout(cfg, build_model(cfg.model, num_actions=num_actions(cfg)))
     if layout is not None:
         _require(

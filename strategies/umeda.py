@@ -18,6 +18,7 @@ from flwr.common import log
 from flwr.serverapp import Grid
 from flwr.serverapp.strategy import FedAvg
 
+from strategies.robust import GroupPlanner, announce_groups
 from umeda_flwr.aggregation import (
     SPECTRAL_AGGREGATIONS,
     RobustRule,
@@ -61,6 +62,10 @@ class UmedaStrategy(FedAvg):
     momentum
         Server momentum on a few keys after the aggregate (the Wi-Fi locator's by default
         through ``aggregation.locator-momentum``); None for none.
+    planner
+        ``(partition id, number of partitions) -> the keys that client trains``, from its
+        sensors: lets :meth:`announce_groups` name before round 1 the groups of keys too
+        few clients hold for the robust rule. None: nothing is announced.
     **fedavg_kwargs
         Sampling and record-key arguments of :class:`flwr.serverapp.strategy.FedAvg`.
 
@@ -77,6 +82,7 @@ class UmedaStrategy(FedAvg):
         aggregator: DiffGNOAggregator | None = None,
         robust: RobustRule | None = None,
         momentum: ServerMomentum | None = None,
+        planner: GroupPlanner | None = None,
         **fedavg_kwargs: Any,
     ) -> None:
         super().__init__(**fedavg_kwargs)
@@ -101,6 +107,7 @@ class UmedaStrategy(FedAvg):
         self.aggregator = aggregator or DiffGNOAggregator(len(self.kernel_keys) * rank * rank)
         self.robust = robust
         self.momentum = momentum
+        self.planner = planner
         self._global: dict[str, np.ndarray] | None = None
 
     def state_dict(self) -> dict[str, Any]:
@@ -145,6 +152,12 @@ class UmedaStrategy(FedAvg):
                 self.momentum.keys[0],
             )
         super().summary()
+
+    def announce_groups(self, partition_ids: Sequence[int], num_partitions: int) -> list[str]:
+        """Name the groups of keys too small for the robust rule (before round 1)."""
+        if self.robust is None or self.planner is None:
+            return []
+        return announce_groups(self.robust, self.planner, partition_ids, num_partitions)
 
     def configure_train(
         self, server_round: int, arrays: ArrayRecord, config: ConfigRecord, grid: Grid

@@ -19,7 +19,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -122,12 +122,26 @@ def modality_aware_average(
 class RobustRule(Protocol):
     """A Byzantine-robust aggregation rule over clients' flat vectors (strategies/robust.py)."""
 
-    def __call__(self, stack: np.ndarray, weights: np.ndarray) -> np.ndarray:
-        """The aggregate ``(D,)`` of the rows of ``stack`` ``(n, D)`` (float64)."""
+    def __call__(
+        self, stack: np.ndarray, weights: np.ndarray, trusted: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The aggregate ``(D,)`` of the rows of ``stack`` ``(n, D)`` (float64).
+
+        ``trusted`` (a bool per row, or None) says which of these clients the rule trusted on
+        the keys every client trained (:meth:`trust`); a group too small for the rule may
+        aggregate over those only.
+        """
         ...
 
     def keep(self, stack: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """Indices of the rows the rule trusts (for an aggregator that needs each client)."""
+        ...
+
+    def trust(self, stack: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The aggregate of a group every client holds, and whom the rule trusts there.
+
+        The second is a bool per row, or None where the rule cannot tell.
+        """
         ...
 
 
@@ -145,32 +159,89 @@ def robust_average(
     Keys are grouped by the set of clients that trained them (a Wi-Fi-only client's keys
     apart from a LiDAR client's), and ``rule`` sees each group's concatenated values over
     its clients, so a rule that selects clients (Krum) selects them on whole updates of the
-    keys they share. A key nobody trained keeps its global value.
+    keys they share. The group every client holds (the shared encoder and heads) is
+    aggregated first, and the clients the rule trusts there (:meth:`RobustRule.trust`) are
+    passed to every other group's call: a group too small for the rule can aggregate over
+    them, since a client that is hostile on one sensor's keys has to send something on the
+    shared ones too. A key nobody trained keeps its global value.
     """
     if not len(client_states) == len(trained) == len(weights):
         raise ValueError("client_states, trained and weights must have one entry per client")
-    groups: dict[tuple[int, ...], list[str]] = {}
-    for key in global_state if keys is None else keys:
-        groups.setdefault(tuple(i for i, t in enumerate(trained) if key in t), []).append(key)
+    groups = key_groups(global_state if keys is None else keys, trained)
+    everyone = tuple(range(len(client_states)))
     w = np.asarray(weights, dtype=np.float64)
-    out: dict[str, np.ndarray] = {}
-    for holders, group in groups.items():
-        if not holders:
-            out.update({k: np.array(global_state[k], copy=True) for k in group})
-            continue
-        stack = np.stack(
+
+    def stack_of(holders: tuple[int, ...], group: list[str]) -> np.ndarray:
+        return np.stack(
             [
                 np.concatenate([np.asarray(client_states[i][k], np.float64).ravel() for k in group])
                 for i in holders
             ]
         )
-        merged = rule(stack, w[list(holders)])
+
+    trusted: np.ndarray | None = None
+    shared: np.ndarray | None = None
+    trust = getattr(rule, "trust", None)  # a bare function of (stack, weights) has none
+    if everyone in groups and trust is not None:
+        shared, trusted = trust(stack_of(everyone, groups[everyone]), w)
+    out: dict[str, np.ndarray] = {}
+    for holders, group in groups.items():
+        if not holders:
+            out.update({k: np.array(global_state[k], copy=True) for k in group})
+            continue
+        if holders == everyone and shared is not None:
+            merged = shared
+        else:
+            stack = stack_of(holders, group)
+            if trusted is None:
+                merged = rule(stack, w[list(holders)])
+            else:
+                merged = rule(stack, w[list(holders)], trusted[list(holders)])
         start = 0
         for key in group:
             ref = np.asarray(global_state[key])
             out[key] = merged[start : start + ref.size].reshape(ref.shape).astype(ref.dtype)
             start += ref.size
     return out
+
+
+def key_groups(
+    keys: Iterable[str], trained: Sequence[set[str]]
+) -> dict[tuple[int, ...], list[str]]:
+    """``keys`` grouped by who trained them: ``(indices into trained) -> keys``, in key order.
+
+    The groups :func:`robust_average` aggregates; with ``trained`` listed per partition the
+    tuples are partition IDs (what ``Robust.announce`` names before round 1).
+    """
+    groups: dict[tuple[int, ...], list[str]] = {}
+    for key in keys:
+        groups.setdefault(tuple(i for i, t in enumerate(trained) if key in t), []).append(key)
+    return groups
+
+
+def key_summary(keys: Sequence[str], most: int = 4) -> str:
+    """A few keys named by their first two dotted parts (``tokenizers.wifi-csi.*``)."""
+    heads: list[str] = []
+    for key in keys:
+        parts = key.split(".")
+        head = ".".join(parts[:2]) + (".*" if len(parts) > 2 else "")
+        if head not in heads:
+            heads.append(head)
+    shown = ", ".join(heads[:most])
+    return shown if len(heads) <= most else f"{shown} and {len(heads) - most} more"
+
+
+def trimmed_mean(stack: np.ndarray, cut: int) -> np.ndarray:
+    """The mean of each column of ``stack`` ``(n, D)`` without its ``cut`` lowest and highest.
+
+    Flower's ``trim_mean`` with the count given instead of a share (the same partition and
+    mean, so equal to it where ``cut = int(share * n)``); needs ``n > 2 cut``.
+    """
+    n = len(stack)
+    if not 0 <= 2 * cut < n:
+        raise ValueError(f"cannot cut {cut} values at each end of {n}")
+    part = np.partition(stack, (cut, n - cut - 1), axis=0)
+    return np.mean(part[cut : n - cut], axis=0)
 
 
 def npy_view(data: bytes, dtype: str, shape: Sequence[int]) -> np.ndarray | None:

@@ -10,7 +10,12 @@ from collections.abc import Iterable
 
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.motion import ACTIONS
-from umeda_flwr.data.partition import ClientData, load_client_data, load_global_test
+from umeda_flwr.data.partition import (
+    ClientData,
+    client_profile,
+    load_client_data,
+    load_global_test,
+)
 from umeda_flwr.data.types import SensingData
 from umeda_flwr.evaluation import Labels
 
@@ -46,6 +51,22 @@ def load_client(
     return load_client_data(
         partition_id, num_partitions, cfg.data, seed=cfg.seed, render=not labels_only
     )
+
+
+def client_modalities(cfg: UmedaConfig, partition_id: int, num_partitions: int) -> tuple[str, ...]:
+    """The sensor streams client ``partition_id`` of ``num_partitions`` has (no data is read).
+
+    What decides which keys it trains (``umeda_flwr.nn.model.trained_keys``), so the server
+    can tell before round 1 which clients will hold which keys.
+    """
+    if cfg.dataset == "mmfi":
+        from umeda_flwr.data.mmfi.federation import client_spec
+
+        base = client_profile(partition_id, num_partitions, cfg.data)
+        return tuple(client_spec(base.profile, cfg.mmfi.modality_list)[1].modalities)
+    if cfg.dataset == "reli11d":
+        return ("lidar",)  # every RELI11D client reads its LiDAR (Reli11dClientProfile.sensors)
+    return tuple(client_profile(partition_id, num_partitions, cfg.data).sensors.modalities)
 
 
 def training_labels(
