@@ -11,6 +11,7 @@ import subprocess
 
 import pytest
 
+from clients.guard import ledger_path
 from tests.support import (
     FLWR,
     SMALL_RUN,
@@ -19,13 +20,28 @@ from tests.support import (
     flwr_run,
     stop_processes_mentioning,
 )
+from umeda_flwr.privacy.ledger import NodeLedger
+from umeda_flwr.privacy.policy import NODE_CONFIG_ENV
 from umeda_flwr.sampling import sampling_seed
 
 pytestmark = pytest.mark.e2e
 
 
 @pytest.fixture(scope="module")
-def flwr_env(tmp_path_factory):
+def node_file(tmp_path_factory):
+    """The simulation's node-config file: every node keeps a ledger file; partition 2 has a
+    policy that takes runs without DP but at most epsilon 1 with it."""
+    folder = tmp_path_factory.mktemp("nodes")
+    path = folder / "nodes.toml"
+    path.write_text(
+        f"ledger-dir = '{folder / 'ledgers'}'\n\n[partition.2]\n"
+        "policy.mechanisms = 'spdp,none'\npolicy.max-epsilon = 1.0\n"
+    )
+    return path
+
+
+@pytest.fixture(scope="module")
+def flwr_env(tmp_path_factory, node_file):
     home = tmp_path_factory.mktemp("flwr-home")
     user_pkg = tmp_path_factory.mktemp("user-strategies")
     (user_pkg / "my_strategies.py").write_text(
@@ -33,7 +49,8 @@ def flwr_env(tmp_path_factory):
         "class PlainFedAvg(FedAvg):\n"
         "    '''A user's strategy: Flower's FedAvg, unchanged.'''\n"
     )
-    yield flwr_environment(home, pythonpath=[user_pkg])
+    # The SuperLink `flwr run` starts passes its environment on to the simulation's nodes.
+    yield {**flwr_environment(home, pythonpath=[user_pkg]), NODE_CONFIG_ENV: str(node_file)}
     # Stop the SuperLink `flwr run` left running and everything it started.
     stop_processes_mentioning(str(home))
 
@@ -46,7 +63,7 @@ def _flwr_run(env, out, run_name, extra, supernodes=3):
     )
 
 
-def test_flwr_run_default_umeda_with_spdp_writes_results(flwr_env, tmp_path):
+def test_flwr_run_default_umeda_with_spdp_writes_results(flwr_env, node_file, tmp_path):
     log = _flwr_run(flwr_env, tmp_path, "umeda", "privacy.mechanism='spdp' privacy.test-seed=3")
     run_dir = tmp_path / "umeda"
     for name in ("config.toml", "results.json", "metrics.csv", "curves.png", "model.pt"):
@@ -62,17 +79,25 @@ def test_flwr_run_default_umeda_with_spdp_writes_results(flwr_env, tmp_path):
             "bytes_up",
             "bytes_down",
             "aggregate_s",
-            "train_loss",
             "epsilon",
+            "epsilon_median",
         ):
             assert entry[key] is not None, key
         assert entry["bytes_up"] > 0 and entry["bytes_down"] > 0
-        assert {c["partition-id"] for c in entry["clients"]} == {0, 1, 2}
-    # The clients evaluate every 5th round and in the last one: here only in round 2.
-    assert results["rounds"][1].get("fed_mpjpe_mm") is None
-    assert results["rounds"][2]["fed_mpjpe_mm"] is not None
-    # Per-round calibration: the worst client's cumulative epsilon grows every round.
+        # Partition 2's own policy (the node-config file) refuses epsilon 2, naming the key.
+        assert {c["partition-id"] for c in entry["clients"]} == {0, 1}
+        assert any("privacy.epsilon" in f for f in entry["failures"]), entry["failures"]
+        # Under DP a reply carries no training loss, and the clients are not asked to score
+        # their private held-out splits: the server's own held-out set scores the model.
+        assert entry["train_loss"] is None and entry.get("fed_mpjpe_mm") is None
+    # Per-round calibration: the worst client's cumulative epsilon grows every round; the
+    # server counts partition 2 too (it was sent the message), so 3 clients released.
     assert results["rounds"][1]["epsilon"] < results["rounds"][2]["epsilon"]
+    assert results["final"]["released_clients"] == 3
+    # Each node's ledger file holds its releases of this run (partition 2 made none).
+    ledgers = node_file.parent / "ledgers"
+    for pid, count in ((0, 2), (1, 2), (2, 0)):
+        assert NodeLedger.open(ledger_path(ledgers, pid)).count("umeda") == count
     final = results["final"]
     assert final["mean_predictor_mpjpe_mm"] > 0 and final["num_partitions"] == 3
     assert results["config"]["strategy"] == "umeda"
