@@ -60,8 +60,12 @@ def app_dir() -> Path:
     """
     with open(ROOT / "pyproject.toml", "rb") as f:
         patterns = tomllib.load(f)["tool"]["flwr"]["app"]["fab-include"]
-    dest = Path(tempfile.mkdtemp(prefix="umeda-app-"))
-    atexit.register(shutil.rmtree, dest, ignore_errors=True)
+    # `flwr build` takes the folder's name as the app's (letters, digits and hyphens only):
+    # mkdtemp's random suffix may hold an underscore, so the app folder sits inside it.
+    parent = Path(tempfile.mkdtemp(prefix="umeda-app-"))
+    atexit.register(shutil.rmtree, parent, ignore_errors=True)
+    dest = parent / "umeda-app"
+    dest.mkdir()
     shutil.copy2(ROOT / "pyproject.toml", dest / "pyproject.toml")
     for pattern in patterns:
         for path in ROOT.glob(pattern):
