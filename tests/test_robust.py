@@ -342,3 +342,43 @@ def test_attack_partitions_place_the_hostile_clients_one_per_profile():
             AttackConfig(**bad)
     with pytest.raises(ConfigError, match="attack.partitions"):
         AttackConfig(kind="duplicate", partitions="6,10")
+
+
+def test_the_locator_momentum_steps_on_the_robust_aggregate_of_its_few_holders():
+    # 12 clients; the Wi-Fi key (the locator's stand-in, with server momentum 0.5) is held by
+    # 6 of them, 2 of which (6, 11) flip every update at 4 x, as 10 does on the rest.
+    from strategies.umeda import UmedaStrategy
+    from tests.test_umeda_strategy import KERNELS, _global, _reply
+    from umeda_flwr.aggregation import ServerMomentum
+
+    key, wifi, hostile = "tokenizers.wifi-csi.w", {0, 2, 5, 6, 8, 11}, {6, 10, 11}
+    rng = np.random.default_rng(5)
+
+    def run(robust, senders):
+        strategy = UmedaStrategy(
+            kernel_keys=KERNELS,
+            kernel_aggregation="fedavg",
+            robust=robust,
+            momentum=ServerMomentum([key], 0.5),
+        )
+        g = _global()
+        for server_round in (1, 2, 3):
+            strategy._global = g
+            replies = []
+            for i in senders:
+                skip = "tokenizers.lidar.w" if i in wifi else key
+                sign = -4.0 if i in hostile else 1.0
+                delta = {k: 1.0 + 0.3 * rng.normal(size=v.shape) for k, v in g.items()}
+                sent = {k: (v + sign * delta[k]).astype(np.float32) for k, v in g.items()}
+                replies.append(_reply(sent, set(g) - {skip}, 10, 100 + i))
+            out, _ = strategy.aggregate_train(server_round, replies)
+            g = {k: array_values(v) for k, v in out.items()}
+        return g[key] - _global()[key]
+
+    honest = run(None, [i for i in range(12) if i not in hostile])  # 1 + 1.5 + 1.75 = 4.25
+    np.testing.assert_allclose(honest, 4.25, atol=0.6)
+    # The rule runs before the momentum: its velocity only sees what the rule let through.
+    for rule in ("trimmed-mean", "median", "multi-krum"):
+        moved = run(Robust(rule, hostile=3), range(12))
+        np.testing.assert_allclose(moved, honest, atol=1.0)
+    assert np.all(run(None, range(12)) < 0)  # the mean with momentum runs the other way
