@@ -192,7 +192,9 @@ class Robust:
                 f"{key_summary(keys)} ({len(keys)} keys) are trained by {n} clients (partitions "
                 f"{', '.join(str(p) for p in holders)})"
             )
-            if shared:
+            if holders == everyone:
+                gets = "they get the coordinate-wise median of all of them"
+            elif shared:
                 gets = (
                     "they get the coordinate-wise median over those of them the rule trusts on "
                     f"the {len(groups[everyone])} keys all {len(everyone)} clients train (it "

@@ -271,9 +271,12 @@ def test_a_group_too_small_for_its_rule_gets_the_median_and_is_named_before_roun
     # Without a group every client trains, the small groups have nothing to take trust from.
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="flwr"):
-        (alone,) = Robust("median", hostile=3).announce({(0, 2, 5, 6, 8, 11): ["wifi.w"]})
-    assert "no group of keys that every client trains" in alone
-    assert "holds only while fewer than 3 of them are hostile" in alone
+        wifi_alone, shared_alone = Robust("median", hostile=3).announce(
+            {tuple(range(6)): ["layers.0.w"], (0, 2, 5): ["wifi.w"]}
+        )
+    assert "no group of keys that every client trains" in wifi_alone
+    assert "holds only while fewer than 2 of them are hostile" in wifi_alone
+    assert "median of all of them" in shared_alone
     # ... and the aggregates are the fallback's: the median over 8, Krum over 12.
     eight, _ = _flipped_group(8, 3)
     np.testing.assert_array_equal(robust(eight, np.ones(8)), np.median(eight, axis=0))
@@ -382,3 +385,12 @@ def test_the_locator_momentum_steps_on_the_robust_aggregate_of_its_few_holders()
         moved = run(Robust(rule, hostile=3), range(12))
         np.testing.assert_allclose(moved, honest, atol=1.0)
     assert np.all(run(None, range(12)) < 0)  # the mean with momentum runs the other way
+
+
+def test_bulyan_names_even_the_shared_group_and_gives_it_the_plain_median(caplog):
+    groups = {tuple(range(12)): ["layers.0.w"], (0, 2, 5, 6, 8, 11): ["wifi_locator.w"]}
+    with caplog.at_level(logging.INFO, logger="flwr"):
+        wifi, shared = Robust("bulyan", hostile=3).announce(groups)
+    assert "trained by 12 clients" in shared and "fewer than the 15 bulyan needs" in shared
+    assert "median of all of them" in shared
+    assert "trusts on the 1 keys all 12 clients train" in wifi
