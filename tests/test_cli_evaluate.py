@@ -24,12 +24,15 @@ TINY = {
     "model.feature-redraw": "per-round",
     "num-server-rounds": 2,
 }
-SCORES = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
+SCORES = ("mpjpe_mm", "rr_mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
 REFERENCES = (
     "mean_predictor_mpjpe_mm",
     "mean_predictor_loc_rmse_cm",
     "scene_mean_predictor_mpjpe_mm",
     "scene_mean_predictor_loc_rmse_cm",
+    "mean_pose_rr_mpjpe_mm",
+    "mean_pose_pa_mpjpe_mm",
+    "majority_top1",
 )
 
 
@@ -50,6 +53,11 @@ def _evaluate(folder, *args):
     return runner.invoke(app, ["evaluate", str(folder), *args], env={"COLUMNS": "1000"})
 
 
+def _majority_top1(actions, majority):
+    labelled = actions[actions >= 0]
+    return float((labelled == majority).mean() * 100) if len(labelled) else float("nan")
+
+
 def _expected(cfg, model, **held_out):
     """The same numbers computed independently: predict + task_metrics, numpy references."""
     model.redraw_features(feature_seed(cfg.seed, cfg.model.feature_redraw, 2))
@@ -59,6 +67,8 @@ def _expected(cfg, model, **held_out):
     train_pose = np.concatenate([t.pose for t in train])
     train_location = np.concatenate([t.location for t in train])
     train_scene = np.concatenate([t.scene for t in train])
+    rr_mean = (train_pose - train_pose[:, :1]).mean(0)
+    majority = np.bincount(np.concatenate([t.action for t in train])).argmax()
 
     def scores(chosen):
         pose = np.concatenate([d.pose for d in chosen])
@@ -81,6 +91,13 @@ def _expected(cfg, model, **held_out):
             "scene_mean_predictor_loc_rmse_cm": metrics.loc_rmse_cm(
                 np.stack(scene_location), location
             ),
+            # The mean body: every training pose with its root moved to the origin, averaged,
+            # then moved onto each test pose's root.
+            "mean_pose_rr_mpjpe_mm": metrics.mpjpe_mm(rr_mean + pose[:, :1], pose),
+            "mean_pose_pa_mpjpe_mm": metrics.pa_mpjpe_mm(
+                np.broadcast_to(rr_mean, pose.shape).copy(), pose
+            ),
+            "majority_top1": _majority_top1(np.concatenate([d.action for d in chosen]), majority),
         }
 
     profiles = {}
@@ -193,6 +210,11 @@ def test_text_output_is_a_table_per_profile_and_overall(run):
         f"{report['overall']['scene_mean_predictor_mpjpe_mm']:.1f}",
         f"{report['overall']['scene_mean_predictor_loc_rmse_cm']:.1f}",
     ]
+    assert overall[4].split() == [
+        f"{report['overall']['mean_pose_rr_mpjpe_mm']:.1f}",
+        f"{report['overall']['mean_pose_pa_mpjpe_mm']:.1f}",
+    ]
+    assert overall[5].split() == [f"{report['overall']['majority_top1']:.1f}"]
 
 
 def test_bad_run_folders_are_refused_with_the_path(tmp_path, run):
@@ -286,6 +308,8 @@ def test_reli11d_scores_a_simulator_model_on_reli11d_test_files(tmp_path, run):
     expected = _expected(cfg, model, dataset="reli11d", **{"reli11d-root": str(root)})
     assert report["overall"].pop("top1") is None  # no action label: nan, null in JSON
     assert np.isnan(expected["overall"].pop("top1"))
+    assert report["overall"].pop("majority_top1") is None
+    assert np.isnan(expected["overall"].pop("majority_top1"))
     assert report["overall"] == pytest.approx(expected["overall"], rel=1e-5)
     text = _evaluate(folder, "--reli11d", str(root))
     assert "frames of RELI11D test files (the run trained on synthetic data)" in text.stdout

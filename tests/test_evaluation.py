@@ -11,12 +11,14 @@ import torch
 from flwr.app import ArrayRecord
 
 from tests.support import TINY_RUN
+from umeda_flwr import metrics
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.federation import load_client, load_global, num_actions
 from umeda_flwr.evaluation import (
     Estimates,
     HeldOut,
     Labels,
+    majority_class,
     merge,
     profile_of,
     reference_scores,
@@ -157,6 +159,38 @@ def test_scene_mean_predictor_uses_the_sample_scene_or_the_global_mean():
     )
 
 
+def test_the_mean_pose_and_majority_references_by_hand():
+    # Two training poses, each a root at its place plus a body: joint 1 sits 1 m (pose a) or
+    # 3 m (pose b) above the root, every other joint on it. The mean root-relative body has
+    # joint 1 at 2 m: placed on each test sample's true root it is off only at joint 1.
+    def posed(root, height):
+        pose = np.zeros((17, 3), np.float32)
+        pose[:] = root
+        pose[1, 2] = root[2] + height
+        return pose
+
+    train = _group([posed([5, 0, 0], 1.0), posed([0, 5, 0], 3.0)], [[5, 0], [0, 5]], [2, 2], 0)
+    train = Labels.of(train)
+    test = _group([posed([1, 1, 0], 2.0), posed([9, 9, 0], 2.5)], [[1, 1], [9, 9]], [2, 0], 0)
+    report = reference_scores(train, HeldOut.from_groups([("E01/P", test)]))
+    overall = report["overall"]
+    # Joint 1 is off by 0 and 0.5 m; 17 joints, 2 samples: 0.5 / 34 m.
+    assert overall["mean_pose_rr_mpjpe_mm"] == pytest.approx(500 / 34, rel=1e-5)
+    assert overall["mean_pose_pa_mpjpe_mm"] <= overall["mean_pose_rr_mpjpe_mm"] + 1e-6
+    assert overall["majority_top1"] == pytest.approx(50.0)  # class 2: right once of twice
+    assert majority_class(train) == 2
+
+
+def test_root_relative_mpjpe_ignores_where_the_person_stands():
+    rng = np.random.default_rng(3)
+    true = rng.normal(size=(5, 17, 3))
+    moved = true + rng.normal(size=(5, 1, 3)) * 10
+    assert metrics.root_relative_mpjpe_mm(moved, true) == pytest.approx(0.0, abs=1e-9)
+    bent = moved.copy()
+    bent[:, 4] += [0.0, 0.0, 0.17]  # one joint 17 cm off: 10 mm per joint on average
+    assert metrics.root_relative_mpjpe_mm(bent, true) == pytest.approx(10.0)
+
+
 def test_merge_joins_reports_entry_by_entry():
     a = {"overall": {"x": 1}, "profiles": {"P": {"x": 1}}}
     b = {"overall": {"y": 2}, "profiles": {"P": {"y": 2}, "Q": {"y": 3}}}
@@ -183,9 +217,9 @@ def test_global_evaluator_records_every_profile_and_both_references(tmp_path):
     entry = recorder.rounds[0]
     groups = load_global(cfg)
     model.redraw_features(cfg.seed)
-    assert {k: entry[k] for k in ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")} == (
-        pytest.approx(evaluate_groups(model, [to_tensors(d) for _, d in groups]))
-    )
+    assert {
+        k: entry[k] for k in ("mpjpe_mm", "rr_mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
+    } == (pytest.approx(evaluate_groups(model, [to_tensors(d) for _, d in groups])))
     assert list(entry["profiles"]) == ["A-wifi", "A-lidar", "B", "C"]
     for profile, scores in entry["profiles"].items():
         mine = [to_tensors(d) for name, d in groups if name.endswith("/" + profile)]

@@ -62,7 +62,13 @@ def _round(r, profiles):
         "loc_rmse_cm": 50.0,
         "train_loss": 1.0,
         "profiles": {
-            p: {"mpjpe_mm": 100.0 * i + r, "pa_mpjpe_mm": 90.0, "top1": 5.0, "loc_rmse_cm": 9.0}
+            p: {
+                "mpjpe_mm": 100.0 * i + r,
+                "rr_mpjpe_mm": 95.0,
+                "pa_mpjpe_mm": 90.0,
+                "top1": 5.0,
+                "loc_rmse_cm": 9.0,
+            }
             for i, p in enumerate(profiles)
         },
     }
@@ -81,7 +87,7 @@ def test_csv_has_the_columns_of_every_profile_in_the_rounds(tmp_path):
     assert header[len(CSV_COLUMNS) :] == [
         f"{p}.{m}"
         for p in ("A-wifi", "B", "mmfi-only")
-        for m in ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
+        for m in ("mpjpe_mm", "rr_mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
     ]
     assert [row["B.mpjpe_mm"] for row in rows] == ["", "101.0", "102.0"]
     assert [row["mmfi-only.top1"] for row in rows] == ["", "", "5.0"]
@@ -99,16 +105,22 @@ def test_curves_draw_every_profile_and_both_references(tmp_path, monkeypatch):
         "scene_mean_predictor_mpjpe_mm": 1200.0,
         "mean_predictor_loc_rmse_cm": 140.0,
         "scene_mean_predictor_loc_rmse_cm": 130.0,
+        "mean_pose_rr_mpjpe_mm": 150.0,
+        "mean_pose_pa_mpjpe_mm": 120.0,
+        "majority_top1": 8.0,
     }
     plot_curves(rounds, tmp_path / "curves.png", final=final)
     assert (tmp_path / "curves.png").stat().st_size > 1000
-    mpjpe, top1, rmse, loss = figures[0].axes
+    mpjpe, rr, pa, top1, rmse, loss = figures[0].axes
     profiles = ["A-wifi", "A-lidar", "B", "C"]
     references = ["mean predictor", "per-scene mean"]
     for ax in (mpjpe, rmse):
         labels = ax.get_legend_handles_labels()[1]
         assert labels == ["global held-out", *profiles, *references]
-    assert top1.get_legend_handles_labels()[1] == ["global held-out", *profiles]
+    for ax in (rr, pa):  # the pose panels read against the mean pose
+        assert ax.get_legend_handles_labels()[1][-1] == "mean pose"
+    assert pa.get_lines()[-1].get_ydata()[0] == 120.0
+    assert top1.get_legend_handles_labels()[1] == ["global held-out", *profiles, "majority class"]
     b_line = mpjpe.get_lines()[3]
     assert list(b_line.get_ydata()) == [200.0, 201.0, 202.0]
     assert loss.get_legend() is None

@@ -250,7 +250,7 @@ KEY_HELP: dict[str, str] = {
     ),
     "attack.clients": "how many partitions are hostile: those with the highest IDs",
     "attack.partitions": (
-        "the hostile partition IDs instead of `attack.clients`, comma-separated (`\"6,10,11\"`: "
+        'the hostile partition IDs instead of `attack.clients`, comma-separated (`"6,10,11"`: '
         "one each of A-wifi, B and C of 12 clients; not with `duplicate`)"
     ),
     "attack.scale": "`sign-flip` sends `-scale` times the honest update",

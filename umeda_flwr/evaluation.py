@@ -13,12 +13,21 @@ results.json and ``umeda evaluate --json`` store::
 with profiles in the order they first appear in the groups. :func:`merge` joins the
 reports of the model and of the references entry by entry.
 
-The two references predict from the clients' training labels only:
+The references predict from the clients' training labels only:
 
 - the *mean predictor*: every sample gets the mean pose and mean location of all
   clients' training data;
 - the *per-scene mean predictor*: a sample gets the mean pose and location of the training
-  data of its own scene (a scene without training data falls back to the global mean).
+  data of its own scene (a scene without training data falls back to the global mean);
+- the *mean pose*: the training labels' mean root-relative pose placed on each sample's true
+  root, scored root-relative and after Procrustes alignment: what a model that finds the
+  person but sees nothing of the body scores (``mean_pose_rr_mpjpe_mm``,
+  ``mean_pose_pa_mpjpe_mm``);
+- the *majority class*: every sample gets the most frequent training action
+  (``majority_top1``).
+
+A pose number is read against the mean pose: root-relative MPJPE and PA-MPJPE below it are
+what the model knows of the body, absolute MPJPE is mostly where the person stands.
 """
 
 from __future__ import annotations
@@ -34,10 +43,15 @@ from umeda_flwr import metrics
 Report = dict[str, Any]
 
 #: The model's scores, in the order every table shows them.
-SCORES = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
-#: The references' scores (they predict no action, and PA-MPJPE of one fixed pose says little).
+SCORES = ("mpjpe_mm", "rr_mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
+#: The location references (their pose is where the mean person stands).
 REFERENCES = ("mean_predictor", "scene_mean_predictor")
-REFERENCE_SCORES = tuple(f"{r}_{m}" for r in REFERENCES for m in ("mpjpe_mm", "loc_rmse_cm"))
+#: The pose and action references: the mean pose on the true root, the majority class.
+POSE_REFERENCE_SCORES = ("mean_pose_rr_mpjpe_mm", "mean_pose_pa_mpjpe_mm", "majority_top1")
+REFERENCE_SCORES = (
+    *(f"{r}_{m}" for r in REFERENCES for m in ("mpjpe_mm", "loc_rmse_cm")),
+    *POSE_REFERENCE_SCORES,
+)
 
 
 def _array(x: Any) -> np.ndarray:
@@ -130,9 +144,10 @@ class HeldOut:
 
 
 def task_scores(estimates: Estimates, labels: Labels) -> dict[str, float]:
-    """MPJPE and PA-MPJPE (mm), top-1 (%) and localization RMSE (cm) of ``estimates``."""
+    """MPJPE, root-relative MPJPE and PA-MPJPE (mm), top-1 (%) and loc RMSE (cm)."""
     return {
         "mpjpe_mm": metrics.mpjpe_mm(estimates.pose, labels.pose),
+        "rr_mpjpe_mm": metrics.root_relative_mpjpe_mm(estimates.pose, labels.pose),
         "pa_mpjpe_mm": metrics.pa_mpjpe_mm(estimates.pose, labels.pose),
         "top1": metrics.top1_percent(estimates.action_logits, labels.action),
         "loc_rmse_cm": metrics.loc_rmse_cm(estimates.location, labels.location),
@@ -178,8 +193,21 @@ def scene_mean_prediction(train: Labels, scene: np.ndarray) -> tuple[np.ndarray,
     return pose, location
 
 
+def mean_pose_prediction(train: Labels, test: Labels) -> np.ndarray:
+    """The training labels' mean root-relative pose on each test sample's true root."""
+    root = metrics.ROOT_JOINT
+    relative = (train.pose - train.pose[:, root : root + 1]).mean(axis=0)
+    return relative[None] + test.pose[:, root : root + 1]
+
+
+def majority_class(train: Labels) -> int:
+    """The most frequent labelled training action (the lowest on a tie); -1 if none."""
+    labelled = train.action[train.action >= 0].astype(np.int64)
+    return int(np.bincount(labelled).argmax()) if len(labelled) else -1
+
+
 def reference_scores(train: Labels, held: HeldOut) -> Report:
-    """MPJPE and loc RMSE of both references, overall and per profile (:data:`REFERENCES`)."""
+    """Every reference's scores overall and per profile (:data:`REFERENCE_SCORES`)."""
     if len(train) == 0:
         raise ValueError("the references need at least one training label")
     test = held.labels
@@ -187,12 +215,23 @@ def reference_scores(train: Labels, held: HeldOut) -> Report:
         "mean_predictor": mean_prediction(train, test.scene),
         "scene_mean_predictor": scene_mean_prediction(train, test.scene),
     }
+    mean_pose = mean_pose_prediction(train, test)
+    majority = majority_class(train)
 
     def one(rows: np.ndarray) -> dict[str, float]:
         out = {}
         for name, (pose, location) in predictions.items():
             out[f"{name}_mpjpe_mm"] = metrics.mpjpe_mm(pose[rows], test.pose[rows])
             out[f"{name}_loc_rmse_cm"] = metrics.loc_rmse_cm(location[rows], test.location[rows])
+        pose, true = mean_pose[rows], test.pose[rows]
+        out["mean_pose_rr_mpjpe_mm"] = metrics.root_relative_mpjpe_mm(pose, true)
+        out["mean_pose_pa_mpjpe_mm"] = metrics.pa_mpjpe_mm(pose, true)
+        labelled = test.action[rows] >= 0
+        out["majority_top1"] = (
+            float((test.action[rows][labelled] == majority).mean() * 100.0)
+            if labelled.any()
+            else float("nan")
+        )
         return out
 
     return {
@@ -213,6 +252,7 @@ def merge(*reports: Mapping[str, Any]) -> Report:
 
 
 __all__ = [
+    "POSE_REFERENCE_SCORES",
     "REFERENCES",
     "REFERENCE_SCORES",
     "SCORES",
@@ -220,6 +260,8 @@ __all__ = [
     "HeldOut",
     "Labels",
     "Report",
+    "majority_class",
+    "mean_pose_prediction",
     "mean_prediction",
     "merge",
     "profile_of",

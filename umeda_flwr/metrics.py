@@ -2,6 +2,8 @@
 
 - MPJPE: mean per-joint position error in mm, absolute (MM-Fi's convention: no root
   alignment, so a wrongly placed person costs the full distance);
+- root-relative MPJPE: MPJPE after both poses are moved so that their root joint (joint 0,
+  the pelvis) is at the origin: the body's articulation and orientation, not its place;
 - PA-MPJPE: MPJPE after a per-sample similarity Procrustes alignment (scale, rotation,
   translation) of the prediction onto the ground truth;
 - top-1 action accuracy in %;
@@ -17,6 +19,16 @@ def mpjpe_mm(pred: np.ndarray, true: np.ndarray) -> float:
     """Mean joint distance in mm between ``(N, J, 3)`` poses given in metres."""
     _check_pose(pred, true)
     return float(np.linalg.norm(pred - true, axis=-1).mean() * 1000.0)
+
+
+#: The root joint of the 17-joint skeleton (Human3.6M order: the pelvis).
+ROOT_JOINT = 0
+
+
+def root_relative_mpjpe_mm(pred: np.ndarray, true: np.ndarray, root: int = ROOT_JOINT) -> float:
+    """MPJPE in mm after each pose is translated so that joint ``root`` is at the origin."""
+    _check_pose(pred, true)
+    return mpjpe_mm(pred - pred[:, root : root + 1], true - true[:, root : root + 1])
 
 
 def procrustes_align(pred: np.ndarray, true: np.ndarray) -> np.ndarray:

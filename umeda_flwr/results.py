@@ -27,6 +27,7 @@ from umeda_flwr.evaluation import SCORES
 CSV_COLUMNS = (
     "round",
     "mpjpe_mm",
+    "rr_mpjpe_mm",
     "pa_mpjpe_mm",
     "top1",
     "loc_rmse_cm",
@@ -131,11 +132,12 @@ def csv_row(entry: Mapping[str, Any], columns: list[str]) -> dict[str, Any]:
 def plot_curves(
     rounds: list[dict[str, Any]], path: Path, final: Mapping[str, Any] | None = None
 ) -> None:
-    """Global MPJPE, top-1, localization RMSE and training loss over rounds.
+    """Global MPJPE (absolute, root-relative, PA), top-1, loc RMSE and train loss over rounds.
 
-    The first three panels also draw each sensor profile's curve (thin lines) and, with
-    ``final``, the mean predictor's and the per-scene mean predictor's MPJPE and RMSE as
-    reference lines.
+    The score panels also draw each sensor profile's curve (thin lines) and, with ``final``,
+    the references as horizontal lines: the mean and per-scene mean predictors for absolute
+    MPJPE and RMSE, the mean pose for root-relative and PA-MPJPE, the majority class for
+    top-1.
     """
     import matplotlib
 
@@ -144,18 +146,27 @@ def plot_curves(
 
     panels = [
         ("mpjpe_mm", "MPJPE (mm)"),
+        ("rr_mpjpe_mm", "root-relative MPJPE (mm)"),
+        ("pa_mpjpe_mm", "PA-MPJPE (mm)"),
         ("top1", "action top-1 (%)"),
         ("loc_rmse_cm", "localization RMSE (cm)"),
         ("train_loss", "train loss"),
     ]
     fed_key = {"mpjpe_mm": "fed_mpjpe_mm", "top1": "fed_top1", "loc_rmse_cm": "fed_loc_rmse_cm"}
-    references = [
+    location = [
         ("mean_predictor", "mean predictor", ":"),
         ("scene_mean_predictor", "per-scene mean", "-."),
     ]
+    references = {
+        "mpjpe_mm": [(f"{p}_mpjpe_mm", name, style) for p, name, style in location],
+        "loc_rmse_cm": [(f"{p}_loc_rmse_cm", name, style) for p, name, style in location],
+        "rr_mpjpe_mm": [("mean_pose_rr_mpjpe_mm", "mean pose", ":")],
+        "pa_mpjpe_mm": [("mean_pose_pa_mpjpe_mm", "mean pose", ":")],
+        "top1": [("majority_top1", "majority class", ":")],
+    }
     profiles = profile_names(rounds)
-    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 3.6))
-    for ax, (key, label) in zip(axes, panels, strict=True):
+    fig, grid = plt.subplots(2, 3, figsize=(12, 7.2))
+    for ax, (key, label) in zip(grid.ravel(), panels, strict=True):
         points = [(r["round"], r[key]) for r in rounds if _finite(r.get(key))]
         if points:
             xs, ys = zip(*points, strict=True)
@@ -165,6 +176,7 @@ def plot_curves(
             if fed:
                 xs, ys = zip(*fed, strict=True)
                 ax.plot(xs, ys, marker="s", linestyle="--", label="clients' held-out")
+        if key != "train_loss":
             for profile in profiles:
                 curve = [
                     (r["round"], r["profiles"][profile][key])
@@ -174,8 +186,8 @@ def plot_curves(
                 if curve:
                     xs, ys = zip(*curve, strict=True)
                     ax.plot(xs, ys, linewidth=0.9, alpha=0.8, label=profile)
-            for prefix, name, style in references:
-                reference = (final or {}).get(f"{prefix}_{key}")
+            for name_key, name, style in references.get(key, []):
+                reference = (final or {}).get(name_key)
                 if _finite(reference):
                     ax.axhline(reference, color="grey", linestyle=style, label=name)
             if ax.get_legend_handles_labels()[0]:

@@ -45,7 +45,7 @@ from umeda_flwr.training import predict, to_tensors
 from umeda_flwr.upload import numpy_state, run_layout
 
 app = ServerApp()
-GLOBAL_METRICS = ("mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
+GLOBAL_METRICS = ("mpjpe_mm", "rr_mpjpe_mm", "pa_mpjpe_mm", "top1", "loc_rmse_cm")
 PRIVACY_TOTALS = ("epsilon", "epsilon_median", "released_clients")
 
 
@@ -71,6 +71,9 @@ def main(grid: Grid, context: Context) -> None:
     log_privacy(cfg, noised_dims(cfg, model), clients)
     round_log = RoundLog()
     evaluator = GlobalEvaluator(cfg, run.recorder, round_log)
+    # The references from every client's training labels, so each round's line reads its
+    # pose and action against the mean pose and the majority class.
+    evaluator.reference_report = evaluator.references(nodes_at_start)
     layout = run_layout(cfg, model)
     reference = state if layout is None else layout.reference(numpy_state(state))
     rules = rules_from_config(cfg, reference, kernel_keys(state))
@@ -96,7 +99,9 @@ def main(grid: Grid, context: Context) -> None:
     )
     # Nodes that died during the run are offline now but still count as partitions.
     num_partitions = max(nodes_at_start, len(list(grid.get_node_ids())))
-    references = evaluator.references(num_partitions)
+    references = evaluator.reference_report
+    if num_partitions != nodes_at_start:
+        references = evaluator.references(num_partitions)
     final = final_results(cfg, run.recorder, references, num_partitions)
     # A run in which no round aggregated anything still ends with a loadable model.
     arrays = result.arrays if len(result.arrays) else run.initial
@@ -204,16 +209,22 @@ def log_done(final: dict[str, Any], run_dir: Path) -> None:
     log(
         INFO,
         "UMEDA done in %.1f s: MPJPE %.1f mm (mean predictor %.1f, per-scene mean %.1f), "
-        "loc RMSE %.1f cm (mean predictor %.1f, per-scene mean %.1f), top-1 %.1f %%. "
+        "root-relative %.1f and PA %.1f mm (mean pose %.1f and %.1f), top-1 %.1f %% "
+        "(majority class %.1f), loc RMSE %.1f cm (mean predictor %.1f, per-scene mean %.1f). "
         "Results: %s",
         final["wall_s"],
         final["mpjpe_mm"],
         final["mean_predictor_mpjpe_mm"],
         final["scene_mean_predictor_mpjpe_mm"],
+        final["rr_mpjpe_mm"],
+        final["pa_mpjpe_mm"],
+        final["mean_pose_rr_mpjpe_mm"],
+        final["mean_pose_pa_mpjpe_mm"],
+        final["top1"],
+        final["majority_top1"],
         final["loc_rmse_cm"],
         final["mean_predictor_loc_rmse_cm"],
         final["scene_mean_predictor_loc_rmse_cm"],
-        final["top1"],
         run_dir,
     )
     if final.get("epsilon") is not None:
@@ -341,6 +352,8 @@ class GlobalEvaluator:
         self.held = HeldOut.from_groups(self.groups)
         self.tensors = [to_tensors(data) for _, data in self.groups]
         self.model = build_model(cfg.model, num_actions=num_actions(cfg), seed=cfg.seed)
+        #: The references' report (:meth:`references`), shown beside each round's scores.
+        self.reference_report: Report | None = None
 
     def __call__(self, server_round: int, arrays: ArrayRecord) -> MetricRecord:
         """Evaluate ``arrays``, log the round's lines and append it to the results."""
@@ -361,9 +374,10 @@ class GlobalEvaluator:
         entry["server_rss_mb"] = process_rss_mb()
         entry["run_dir_mb"] = folder_mb(self.recorder.run_dir)
         self.recorder.add_round(entry)
-        log(INFO, "%s", format_round(entry, self.cfg.num_server_rounds))
+        rounds = self.cfg.num_server_rounds
+        log(INFO, "%s", format_round(entry, rounds, self.reference_report))
         if entry["profiles"]:
-            log(INFO, "%s", format_profiles(entry, self.cfg.num_server_rounds))
+            log(INFO, "%s", format_profiles(entry, rounds, self.reference_report))
         return MetricRecord(scores)
 
     def evaluate(self) -> Report:
@@ -371,18 +385,22 @@ class GlobalEvaluator:
         return score(self.held, Estimates.join([predict(self.model, t) for t in self.tensors]))
 
     def references(self, num_partitions: int) -> Report:
-        """The mean and per-scene mean predictors' errors, from all clients' training labels."""
+        """Every reference's scores (evaluation.py), from all clients' training labels."""
         return reference_scores(training_labels(self.cfg, num_partitions), self.held)
 
 
-def format_round(entry: dict[str, Any], num_rounds: int) -> str:
-    """One progress line: loss, the three tasks, traffic and aggregation time."""
+def format_round(entry: dict[str, Any], num_rounds: int, references: Report | None = None) -> str:
+    """One progress line: loss, the three tasks (pose against the mean pose), traffic, time."""
     loss = entry.get("train_loss")
+    ref = (references or {}).get("overall", {})
     return (
         f"[round {entry['round']}/{num_rounds}] "
         f"train loss {'-' if loss is None else f'{loss:.4f}'} | "
-        f"MPJPE {entry['mpjpe_mm']:.1f} mm (PA {entry['pa_mpjpe_mm']:.1f}) | "
-        f"top-1 {entry['top1']:.1f} % | loc RMSE {entry['loc_rmse_cm']:.1f} cm | "
+        f"MPJPE {entry['mpjpe_mm']:.1f} mm, root-rel. {entry['rr_mpjpe_mm']:.1f}"
+        f"{_against(ref, 'mean_pose_rr_mpjpe_mm', ' (mean pose {:.1f})')}, "
+        f"PA {entry['pa_mpjpe_mm']:.1f}{_against(ref, 'mean_pose_pa_mpjpe_mm', ' ({:.1f})')} | "
+        f"top-1 {entry['top1']:.1f} %{_against(ref, 'majority_top1', ' (majority {:.1f})')} | "
+        f"loc RMSE {entry['loc_rmse_cm']:.1f} cm | "
         f"up {entry['bytes_up'] / 1e6:.2f} MB down {entry['bytes_down'] / 1e6:.2f} MB | "
         f"aggregate {entry['aggregate_s'] * 1000:.1f} ms"
         + (
@@ -400,16 +418,39 @@ def format_round(entry: dict[str, Any], num_rounds: int) -> str:
     )
 
 
-def format_profiles(entry: dict[str, Any], num_rounds: int) -> str:
-    """The round's second line: MPJPE, loc RMSE and top-1 of each sensor profile."""
-    parts = [
-        f"{name} {p['mpjpe_mm']:.1f} / {p['loc_rmse_cm']:.1f} / {p['top1']:.1f}"
-        for name, p in entry["profiles"].items()
-    ]
+def format_profiles(
+    entry: dict[str, Any], num_rounds: int, references: Report | None = None
+) -> str:
+    """The round's second line: each sensor profile's scores.
+
+    MPJPE, the pose against the mean pose (root-relative and PA, as ratios when the
+    references are known), top-1 and loc RMSE.
+    """
+    parts = []
+    for name, p in entry["profiles"].items():
+        ref = (references or {}).get("profiles", {}).get(name, {})
+        rr = _ratio(p["rr_mpjpe_mm"], ref.get("mean_pose_rr_mpjpe_mm"))
+        pa = _ratio(p["pa_mpjpe_mm"], ref.get("mean_pose_pa_mpjpe_mm"))
+        parts.append(
+            f"{name} {p['mpjpe_mm']:.1f} / {rr} / {pa} / {p['top1']:.1f} / {p['loc_rmse_cm']:.1f}"
+        )
     return (
-        f"[round {entry['round']}/{num_rounds}] per profile, MPJPE mm / loc RMSE cm / top-1 %: "
+        f"[round {entry['round']}/{num_rounds}] per profile, MPJPE mm / root-rel. / PA "
+        f"({'x the mean pose' if references else 'mm'}) / top-1 % / loc RMSE cm: "
         + " | ".join(parts)
     )
+
+
+def _against(reference: Mapping[str, Any], key: str, text: str) -> str:
+    value = reference.get(key)
+    return "" if value is None else text.format(value)
+
+
+def _ratio(value: float, reference: float | None) -> str:
+    """``value`` as a ratio to ``reference`` (``0.62x``), or in mm without one."""
+    if reference is None or not reference:
+        return f"{value:.1f}"
+    return f"{value / reference:.2f}x"
 
 
 __all__ = [

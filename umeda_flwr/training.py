@@ -14,9 +14,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from umeda_flwr import metrics
 from umeda_flwr.config import WIFI_LOCATOR_LR_SCALE, UmedaConfig
 from umeda_flwr.data.types import SensingData
+from umeda_flwr.evaluation import Estimates, Labels, task_scores
 from umeda_flwr.nn.model import ModelOutput, SensorBatch, UmedaModel
 from umeda_flwr.seeds import derived_generator
 
@@ -507,11 +507,12 @@ def drop_modalities(data: TensorData, rate: float, *, generator: torch.Generator
 
 
 def task_metrics(out: ModelOutput, data: TensorData) -> dict[str, float]:
-    """MPJPE, PA-MPJPE, top-1 and localization RMSE of predictions ``out``."""
-    pose, true_pose = out.pose.cpu().numpy(), data.pose.cpu().numpy()
-    return {
-        "mpjpe_mm": metrics.mpjpe_mm(pose, true_pose),
-        "pa_mpjpe_mm": metrics.pa_mpjpe_mm(pose, true_pose),
-        "top1": metrics.top1_percent(out.action_logits.cpu().numpy(), data.action.cpu().numpy()),
-        "loc_rmse_cm": metrics.loc_rmse_cm(out.location.cpu().numpy(), data.location.cpu().numpy()),
-    }
+    """The task scores of predictions ``out`` (:func:`umeda_flwr.evaluation.task_scores`)."""
+    estimates = Estimates(
+        out.pose.cpu().numpy(), out.location.cpu().numpy(), out.action_logits.cpu().numpy()
+    )
+    action = data.action.cpu().numpy()
+    labels = Labels(
+        data.pose.cpu().numpy(), data.location.cpu().numpy(), action, np.zeros_like(action)
+    )
+    return task_scores(estimates, labels)

@@ -260,6 +260,7 @@ COLUMNS = (
         (
             ("n", "n", "d"),
             ("MPJPE mm", "mpjpe_mm", ".1f"),
+            ("root-rel. mm", "rr_mpjpe_mm", ".1f"),
             ("PA-MPJPE mm", "pa_mpjpe_mm", ".1f"),
             ("top-1 %", "top1", ".1f"),
             ("loc RMSE cm", "loc_rmse_cm", ".1f"),
@@ -279,6 +280,14 @@ COLUMNS = (
             ("RMSE cm", "scene_mean_predictor_loc_rmse_cm", ".1f"),
         ),
     ),
+    (
+        "mean pose",
+        (
+            ("root-rel. mm", "mean_pose_rr_mpjpe_mm", ".1f"),
+            ("PA mm", "mean_pose_pa_mpjpe_mm", ".1f"),
+        ),
+    ),
+    ("majority", (("top-1 %", "majority_top1", ".1f"),)),
 )
 
 
@@ -318,8 +327,9 @@ def format_report(report: Mapping[str, Any]) -> str:
             f"{report['run']}: model after round {report['round']} on {report['samples']} "
             f"{source} ({report['dataset']}, seed {report['seed']}"
             + (", the run's seed)" if same else f"; the run's seed was {report['run_seed']})"),
-            f"references: the mean and the per-scene mean of the training labels of the run's "
-            f"{report['num_partitions']} clients",
+            "references, from the training labels of the run's "
+            f"{report['num_partitions']} clients: their mean and per-scene mean, their mean "
+            "root-relative pose on each sample's true root, their most frequent action",
             "",
             *table,
         ]
