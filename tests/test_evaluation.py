@@ -13,7 +13,7 @@ from flwr.app import ArrayRecord
 from tests.support import TINY_RUN
 from umeda_flwr import metrics
 from umeda_flwr.config import UmedaConfig
-from umeda_flwr.data.federation import load_client, load_global, num_actions
+from umeda_flwr.data.federation import load_client, load_global, num_actions, scene_priors
 from umeda_flwr.evaluation import (
     Estimates,
     HeldOut,
@@ -157,6 +157,16 @@ def test_scene_mean_predictor_uses_the_sample_scene_or_the_global_mean():
     assert overall["mean_predictor_loc_rmse_cm"] == pytest.approx(
         math.sqrt((41 + 164 + 74) / 9 / 3) * 100
     )
+
+
+def test_an_unseen_scene_gets_its_installation_prior_for_the_location():
+    train = Labels.of(_group(_constant_poses([0, 2]), [[0, 0], [2, 0]], [0, 0], 0))
+    pose, location = scene_mean_prediction(train, np.array([0, 3]), priors={3: (7.0, 1.5)})
+    np.testing.assert_allclose(location, [[1, 0], [7, 1.5]])
+    np.testing.assert_allclose(pose[1, :, 0], 1.0)  # the pose has no prior: the global mean
+    config = UmedaConfig.from_run_config({})
+    priors = scene_priors(config)
+    assert priors[0] == pytest.approx((3.0, 2.5))  # E01's walkable area (1.8-4.2, 1.7-3.3)
 
 
 def test_the_mean_pose_and_majority_references_by_hand():

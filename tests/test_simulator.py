@@ -22,6 +22,7 @@ from umeda_flwr.data.sensors import (
     render_mmwave,
     render_wifi_csi,
 )
+from umeda_flwr.data.sensors.lidar import detected_window
 from umeda_flwr.data.sensors.wifi import _static_channel
 from umeda_flwr.data.synthetic import SensorSpec, simulate
 from umeda_flwr.data.types import MODALITIES, SensingData
@@ -490,6 +491,26 @@ def test_lidar_clutter_adds_background_beyond_the_person():
     assert 10 < len(far) < 0.3 * len(p)
     size = np.asarray(scene.size)
     assert np.all((far > -0.1) & (far < size + 0.1))  # on the floor, walls, furniture
+
+
+def test_lidar_clutter_is_aimed_from_the_returns_not_from_the_labels():
+    # A person hidden behind the rig (outside the field of view) returns nothing: its
+    # clutter spreads over the whole field of view instead of gathering around its bearing.
+    scene = SCENES["E01"]
+    behind = np.asarray(scene.lidar_pos[:2]) - [0.3, 0.0]
+    j = _pose(STAND, [behind, _facing(scene, 2.5)])[:, 0]
+    points, mask = render_lidar(j, scene, 512, np.random.default_rng(5))
+    sensor = np.asarray(scene.lidar_pos)
+    spread = []
+    for i in range(2):
+        rel = points[i][mask[i]] - sensor
+        spread.append(np.ptp(np.arctan2(rel[:, 1], rel[:, 0])))
+    assert spread[0] > 1.5 * 0.35 * 2  # most of the 120 degree field of view
+    assert spread[1] < 0.35 * 2 + 0.1  # the detected person's window
+    # The window is the circular mean of the returns' azimuths.
+    pts = sensor + np.array([[[1.0, 0.1, 0.0], [1.0, -0.1, 0.0], [0.0, 5.0, 0.0]]])
+    centre, half = detected_window(pts, np.array([[True, True, False]]), sensor, scene)
+    assert centre[0] == pytest.approx(0.0, abs=1e-9) and half[0] == pytest.approx(0.35)
 
 
 # --------------------------------------------------------------------------- mmWave

@@ -18,7 +18,10 @@ The references predict from the clients' training labels only:
 - the *mean predictor*: every sample gets the mean pose and mean location of all
   clients' training data;
 - the *per-scene mean predictor*: a sample gets the mean pose and location of the training
-  data of its own scene (a scene without training data falls back to the global mean);
+  data of its own scene; a scene without training data gets the global mean pose and, where
+  the dataset gives one, the scene's installation prior for the location (the simulator's
+  walkable-area centre, the origin of the Wi-Fi frame the model is given), else the global
+  mean location;
 - the *mean pose*: the training labels' mean root-relative pose placed on each sample's true
   root, scored root-relative and after Procrustes alignment: what a model that finds the
   person but sees nothing of the body scores (``mean_pose_rr_mpjpe_mm``,
@@ -178,11 +181,14 @@ def mean_prediction(train: Labels, scene: np.ndarray) -> tuple[np.ndarray, np.nd
     )
 
 
-def scene_mean_prediction(train: Labels, scene: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def scene_mean_prediction(
+    train: Labels, scene: np.ndarray, priors: Mapping[int, Sequence[float]] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The per-scene mean predictor for samples of scenes ``scene`` (``(N,)`` indices).
 
     A sample gets the mean pose and location of the training samples of its scene; a scene
-    with no training sample gets the mean of all of them.
+    with no training sample gets the mean pose of all of them and the location ``priors``
+    gives it (scene index -> ground-plane point), else the mean location of all of them.
     """
     pose, location = (np.array(a) for a in mean_prediction(train, scene))
     for s in np.unique(scene):
@@ -190,6 +196,8 @@ def scene_mean_prediction(train: Labels, scene: np.ndarray) -> tuple[np.ndarray,
         if mine.any():
             pose[scene == s] = train.pose[mine].mean(axis=0)
             location[scene == s] = train.location[mine].mean(axis=0)
+        elif priors is not None and int(s) in priors:
+            location[scene == s] = np.asarray(priors[int(s)], dtype=location.dtype)
     return pose, location
 
 
@@ -206,14 +214,20 @@ def majority_class(train: Labels) -> int:
     return int(np.bincount(labelled).argmax()) if len(labelled) else -1
 
 
-def reference_scores(train: Labels, held: HeldOut) -> Report:
-    """Every reference's scores overall and per profile (:data:`REFERENCE_SCORES`)."""
+def reference_scores(
+    train: Labels, held: HeldOut, priors: Mapping[int, Sequence[float]] | None = None
+) -> Report:
+    """Every reference's scores overall and per profile (:data:`REFERENCE_SCORES`).
+
+    ``priors``: each scene's installation prior for the location (scene index ->
+    ground-plane point), for scenes without training data (:func:`scene_mean_prediction`).
+    """
     if len(train) == 0:
         raise ValueError("the references need at least one training label")
     test = held.labels
     predictions = {
         "mean_predictor": mean_prediction(train, test.scene),
-        "scene_mean_predictor": scene_mean_prediction(train, test.scene),
+        "scene_mean_predictor": scene_mean_prediction(train, test.scene, priors),
     }
     mean_pose = mean_pose_prediction(train, test)
     majority = majority_class(train)

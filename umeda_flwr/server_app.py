@@ -29,7 +29,8 @@ from umeda_flwr.checkpoint import (
     restore_strategy_state,
 )
 from umeda_flwr.config import SUM_MECHANISMS, ConfigError, UmedaConfig
-from umeda_flwr.data.federation import load_global, num_actions, training_labels
+from umeda_flwr.data.federation import load_global, num_actions, scene_priors, training_labels
+from umeda_flwr.data.synthetic import SIMULATOR_VERSION
 from umeda_flwr.evaluation import Estimates, HeldOut, Report, reference_scores, score
 from umeda_flwr.evaluation import merge as merge_reports
 from umeda_flwr.grid import PromptGrid
@@ -200,6 +201,7 @@ def final_results(
         "profiles": report["profiles"],
         "rounds": cfg.num_server_rounds,
         "num_partitions": num_partitions,
+        **({"simulator": SIMULATOR_VERSION} if cfg.dataset == "synthetic" else {}),
         "wall_s": recorder.elapsed(),
     }
 
@@ -386,7 +388,8 @@ class GlobalEvaluator:
 
     def references(self, num_partitions: int) -> Report:
         """Every reference's scores (evaluation.py), from all clients' training labels."""
-        return reference_scores(training_labels(self.cfg, num_partitions), self.held)
+        labels = training_labels(self.cfg, num_partitions)
+        return reference_scores(labels, self.held, scene_priors(self.cfg))
 
 
 def format_round(entry: dict[str, Any], num_rounds: int, references: Report | None = None) -> str:

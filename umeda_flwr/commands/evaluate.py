@@ -208,7 +208,8 @@ def evaluate_run(
     so in a room no client saw the per-scene mean is the global mean. ``echo`` gets
     progress lines (data generation). The result is what ``--json`` prints.
     """
-    from umeda_flwr.data.federation import load_global, training_labels
+    from umeda_flwr.data.federation import load_global, scene_priors, training_labels
+    from umeda_flwr.data.synthetic import SIMULATOR_VERSION
     from umeda_flwr.training import predict, to_tensors
 
     run = load_run(folder)
@@ -234,7 +235,7 @@ def evaluate_run(
     pids = _progress("  clients")(range(run.num_partitions))
     train = training_labels(run.cfg, run.num_partitions, pids)
     echo(f"  {len(train)} training labels in {time.perf_counter() - start:.1f} s")
-    report = merge(score(held, estimates), reference_scores(train, held))
+    report = merge(score(held, estimates), reference_scores(train, held, scene_priors(cfg)))
     return {
         "run": str(run.folder),
         "dataset": cfg.dataset,
@@ -249,6 +250,7 @@ def evaluate_run(
         ),
         "samples": len(held.labels),
         "num_partitions": run.num_partitions,
+        **({"simulator": SIMULATOR_VERSION} if cfg.dataset == "synthetic" else {}),
         **report,
     }
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+import numpy as np
+
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data.motion import ACTIONS
 from umeda_flwr.data.partition import (
@@ -80,6 +82,22 @@ def training_labels(
     return Labels.join(
         [Labels.of(load_client(cfg, pid, num_partitions, labels_only=True).train) for pid in pids]
     )
+
+
+def scene_priors(cfg: UmedaConfig) -> dict[int, tuple[float, float]]:
+    """Each scene's installation prior for the location: scene index -> ground-plane point.
+
+    On the simulator, the centre of the room's walkable area, the origin of the Wi-Fi frame
+    the model is given (``synthetic.wifi_frame``); the real datasets give none.
+    """
+    if cfg.dataset != "synthetic":
+        return {}
+    from umeda_flwr.data.sensors.scene import SCENES
+
+    return {
+        room.index: tuple(float(v) for v in 0.5 * (np.add(room.walk_min, room.walk_max)))
+        for room in SCENES.values()
+    }
 
 
 def load_global(cfg: UmedaConfig) -> list[tuple[str, SensingData]]:

@@ -24,6 +24,11 @@ from umeda_flwr.data.sensors import (
 )
 from umeda_flwr.data.types import MODALITIES, POINT_CHANNELS, SensingData
 
+#: The simulator's version, recorded in results.json: a change that makes different samples
+#: from the same seed takes a new one. 1: LiDAR clutter aimed around the true joints' mean
+#: azimuth; 2: around the body returns the sensor got (what a detector on the box sees).
+SIMULATOR_VERSION = 2
+
 #: Wi-Fi packets per frame and their rate (MM-Fi: 10 packets at 100 Hz per 10 Hz frame).
 PACKETS = 10
 # People perform actions facing the sensors (MM-Fi protocol), not in a random direction.

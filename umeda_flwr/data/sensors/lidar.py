@@ -7,6 +7,7 @@ import numpy as np
 from umeda_flwr.data.sensors.body import body_capsules, check_joints, norm
 from umeda_flwr.data.sensors.scene import Scene
 from umeda_flwr.data.sensors.surfaces import (
+    ROI_HALF_WIDTH,
     check_budget,
     in_fov,
     occluded,
@@ -28,6 +29,24 @@ _LIDAR_OVERSAMPLE = 1.4
 _LIDAR_RANGE_STD = 0.015
 _LIDAR_BACKGROUND_SHARE = 0.12
 _LIDAR_OUTLIER_SHARE = 0.015
+
+
+def detected_window(
+    points: np.ndarray, mask: np.ndarray, sensor: np.ndarray, scene: Scene
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each sample's crop window from its body returns: centre azimuth and half-width (rad).
+
+    The centre is the circular mean azimuth of the returns in ``mask`` (world frame); a
+    sample with none gets the sensor's boresight and its whole azimuth field of view.
+    """
+    rel = points - sensor
+    az = np.arctan2(rel[..., 1], rel[..., 0])
+    weight = mask.astype(np.float64)
+    centre = np.arctan2((np.sin(az) * weight).sum(1), (np.cos(az) * weight).sum(1))
+    seen = mask.any(1)
+    centre = np.where(seen, centre, scene.lidar_yaw)
+    half = np.where(seen, ROI_HALF_WIDTH, scene.lidar_fov[0])
+    return centre, half
 
 
 def render_lidar(
@@ -84,11 +103,13 @@ def render_lidar(
     mask &= np.cumsum(mask, axis=1) <= (num_points - n_bg - n_out)[:, None]
     points, masks = [surface.points], [mask]
     if clutter:
-        centre = joints.mean(1) - sensor
-        centre_az = np.arctan2(centre[:, 1], centre[:, 0])
+        # The crop is what a detector on the box could compute, not the labels: the
+        # direction of the body returns the sensor got (a person with none: boresight and
+        # the whole field of view).
+        centre_az, half_width = detected_window(surface.points, mask, sensor, scene)
         for counts, mixed in ((n_bg, False), (n_out, True)):
             width = int(counts.max(initial=0))
-            direction = roi_directions(centre_az, width, scene.lidar_fov[1], rng)
+            direction = roi_directions(centre_az, width, scene.lidar_fov[1], rng, half_width)
             dist = ray_scene_distance(sensor, direction, scene)
             if mixed:  # an edge-straddling beam averages foreground and background
                 dist = rng.uniform(0.3, 1.0, dist.shape) * dist

@@ -10,7 +10,7 @@ from umeda_flwr.data.sensors.body import OCCLUDERS, cross, dot, norm, unit
 from umeda_flwr.data.sensors.scene import Scene
 
 # Half-width (rad) of the azimuth window around the person kept by the region of interest.
-_ROI_HALF_WIDTH = 0.35
+ROI_HALF_WIDTH = 0.35
 
 
 def gather(x: np.ndarray, index: np.ndarray) -> np.ndarray:
@@ -224,11 +224,16 @@ def ray_scene_distance(origin: np.ndarray, direction: np.ndarray, scene: Scene) 
 
 
 def roi_directions(
-    centre_azimuth: np.ndarray, count: int, elevation_half: float, rng: np.random.Generator
+    centre_azimuth: np.ndarray,
+    count: int,
+    elevation_half: float,
+    rng: np.random.Generator,
+    half_width: np.ndarray | float = ROI_HALF_WIDTH,
 ) -> np.ndarray:
-    """Draw unit beam directions ``(N, count, 3)`` in the window around the person."""
+    """Draw unit beam directions ``(N, count, 3)`` in each sample's azimuth window."""
     n = len(centre_azimuth)
-    az = centre_azimuth[:, None] + rng.uniform(-_ROI_HALF_WIDTH, _ROI_HALF_WIDTH, (n, count))
+    half = np.broadcast_to(np.asarray(half_width, dtype=np.float64), (n,))[:, None]
+    az = centre_azimuth[:, None] + half * rng.uniform(-1.0, 1.0, (n, count))
     el = rng.uniform(-elevation_half, elevation_half, (n, count))
     return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
 
