@@ -12,7 +12,7 @@ from umeda_flwr.data.motion import ACTIONS
 from umeda_flwr.data.partition import PROFILES
 from umeda_flwr.data.synthetic import simulate
 from umeda_flwr.data.types import SensingData
-from umeda_flwr.evaluation import Labels, scene_mean_prediction
+from umeda_flwr.evaluation import Labels, mean_pose_prediction, scene_mean_prediction
 from umeda_flwr.nn.model import ModelOutput, SensorBatch, build_model
 from umeda_flwr.training import (
     label_log_prior,
@@ -164,8 +164,9 @@ def test_a_short_centralized_fit_beats_the_per_scene_mean(profile):
 
     200 steps on 2 x 96 samples of two scenes, scored on unseen subjects: the model must
     beat the per-scene mean predictor by far in MPJPE and localization, and on the dense
-    LiDAR of profile B its posture must beat the mean posture placed at the true location
-    (64 LiDAR points need more than 200 steps for that).
+    LiDAR of profile B its body must beat the mean pose on the true root, root-relative and
+    after Procrustes alignment (measured 0.92x and 0.98x here; 0.76x and 0.79x after 400
+    steps; 64 LiDAR points need more than 200 steps for that).
     """
     torch.manual_seed(0)
     train = _profile_data(profile, 96, seed=1, subjects=np.arange(6))
@@ -186,12 +187,10 @@ def test_a_short_centralized_fit_beats_the_per_scene_mean(profile):
     assert scores["loc_rmse_cm"] < 0.25 * metrics.loc_rmse_cm(location, test.location)
     if profile != "B":
         return
-    # The mean training posture at the true location: what a model that learned only
-    # where people are would score.
-    relative = train.pose.copy()
-    relative[..., :2] -= train.location[:, None]
-    placed = relative.mean(0)[None].repeat(len(test), 0)
-    placed[..., :2] += test.location[:, None]
+    # The mean pose on the true root: what a model that learned only where people are
+    # would score (the runs' own reference, umeda_flwr/evaluation.py).
+    placed = mean_pose_prediction(Labels.of(train), Labels.of(test))
+    assert scores["rr_mpjpe_mm"] < 0.95 * metrics.root_relative_mpjpe_mm(placed, test.pose)
     assert scores["pa_mpjpe_mm"] < metrics.pa_mpjpe_mm(placed, test.pose)
 
 
