@@ -94,7 +94,7 @@ def noise_excess(honest: int, replied: int) -> float:
 
 
 def skellam_rdp(alpha: float, variance: float, l1: float, l2: float) -> float:
-    """The RDP of order ``alpha`` of Skellam noise of ``variance`` on a sum of sensitivity l1, l2."""
+    """RDP of order ``alpha`` of Skellam noise of ``variance`` on a sum of sensitivity l1, l2."""
     if alpha <= 1 or variance <= 0:
         raise ValueError(f"need alpha > 1 and variance > 0, got {alpha}, {variance}")
     v = variance
