@@ -202,8 +202,8 @@ class RunStrategy(Strategy):
     ) -> MetricRecord | None:
         """Average the valid evaluate replies with the inner strategy, recorded."""
         run_round = server_round + self.offset
-        if not self.evaluates(run_round):
-            return None
+        if not self.evaluates(run_round) or self.tally is not None:
+            return None  # under DP the clients were not asked (configure_evaluate)
         valid = self.validator.filter(run_round, "evaluate", replies)
         if not valid:
             log(INFO, "Reply validation: round %d: no valid evaluate replies", run_round)
