@@ -9,7 +9,8 @@ It enforces, in this order:
    the simulation's node-config file): a run that asks for less privacy than the node
    accepts (a mechanism it does not take, a larger epsilon, delta or clip, a test seed,
    ``scope='kernel'``, ``attack.*``, ``'per-round'`` without a node budget) is refused with
-   an error reply (code ``POLICY_REFUSED``) naming the key.
+   an error reply (code ``POLICY_REFUSED``) naming the key; so is ``train.centralized``, DP
+   or not (the oracle trains on every partition's raw data).
 2. **Routes under DP.** With ``privacy.mechanism`` set, the oracle routes that upload what
    DP does not cover are refused (code ``PRIVATE_ROUTE``): ``train.centralized`` (trains on
    every partition's raw data), ``train.scaffold`` (its control variate is an unclipped,
@@ -111,6 +112,11 @@ def privacy_guard(msg: Message, context: Context, call_next: ClientAppCallable) 
         refusal = policy.refusal(cfg.privacy, cfg.attack.kind)
         if refusal is not None:
             return _refuse(msg, POLICY_REFUSED, f"this node's privacy policy refuses {refusal}")
+        if route == "train.centralized":  # even a run without DP: it is not this node's data
+            why = UNCOVERED_ROUTES[route]
+            return _refuse(
+                msg, POLICY_REFUSED, f"a node with a privacy policy refuses '{route}': {why}"
+            )
     if cfg.privacy.mechanism == "none":
         return call_next(msg, context)
     if route in UNCOVERED_ROUTES:

@@ -161,6 +161,15 @@ def test_a_node_with_a_policy_refuses_a_run_that_asks_for_less(overrides, key):
     assert key in reply.error.reason
 
 
+def test_a_node_with_a_policy_refuses_the_centralized_oracle_even_without_dp():
+    run_config = _run_config()
+    msg, _ = _message(run_config, message_type="train.centralized", config={"union-steps": 2})
+    node = {"policy.mechanisms": "spdp,none"}
+    reply = client_app.app(msg, _context(run_config, **node))
+    assert reply.has_error() and reply.error.code == POLICY_REFUSED
+    assert "train.centralized" in reply.error.reason
+
+
 def test_a_run_within_the_policy_is_served():
     run_config = _run_config(**{**PRIVATE, "privacy.calibration": "total"})
     msg, _ = _message(run_config)
