@@ -12,6 +12,7 @@ from umeda_flwr.cli import app
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.data import mmfi
 from umeda_flwr.data.federation import load_client, load_global, num_actions
+from umeda_flwr.data.sensors.scene import SCENE_NAMES, SCENES
 from umeda_flwr.nn.model import build_model, feature_seed
 from umeda_flwr.results import RunRecorder
 from umeda_flwr.training import evaluate_groups, to_tensors
@@ -77,12 +78,17 @@ def _expected(cfg, model, **held_out):
         out = evaluate_groups(model, [to_tensors(d) for d in chosen])
         scene_pose, scene_location = [], []
         for s in scene:
-            rows = train_scene == s if (train_scene == s).any() else slice(None)
+            seen = (train_scene == s).any()
+            rows = train_scene == s if seen else slice(None)
             scene_pose.append(train_pose[rows].mean(0))
-            scene_location.append(train_location[rows].mean(0))
+            # A room without training data: the centre of its walkable area (the simulator's
+            # installation prior, which the Wi-Fi frame is given).
+            room = SCENES[SCENE_NAMES[int(s)]]
+            prior = 0.5 * (np.asarray(room.walk_min) + np.asarray(room.walk_max))
+            scene_location.append(train_location[rows].mean(0) if seen else prior)
         mean_pose = np.broadcast_to(train_pose.mean(0), pose.shape)
         mean_location = np.broadcast_to(train_location.mean(0), location.shape)
-        return {
+        entry = {
             **out,
             "n": len(pose),
             "mean_predictor_mpjpe_mm": metrics.mpjpe_mm(mean_pose, pose),
@@ -99,6 +105,9 @@ def _expected(cfg, model, **held_out):
             ),
             "majority_top1": _majority_top1(np.concatenate([d.action for d in chosen]), majority),
         }
+        entry["rr_vs_mean_pose"] = entry["rr_mpjpe_mm"] / entry["mean_pose_rr_mpjpe_mm"]
+        entry["pa_vs_mean_pose"] = entry["pa_mpjpe_mm"] / entry["mean_pose_pa_mpjpe_mm"]
+        return entry
 
     profiles = {}
     for name, _ in groups:
@@ -136,7 +145,7 @@ def test_json_holds_every_profile_and_both_references_as_computed_independently(
     assert report["num_partitions"] == 3 and report["run"] == str(folder)
     assert list(report["profiles"]) == ["A-wifi", "A-lidar", "B", "C"]
     for entry in [report["overall"], *report["profiles"].values()]:
-        assert set(entry) == {*SCORES, "n", *REFERENCES}
+        assert set(entry) == {*SCORES, "n", *REFERENCES, "rr_vs_mean_pose", "pa_vs_mean_pose"}
     expected = _expected(cfg, model, seed=5)
     assert report["overall"] == pytest.approx(expected["overall"], rel=1e-5)
     for profile, entry in report["profiles"].items():

@@ -254,6 +254,29 @@ def reference_scores(
     }
 
 
+def with_pose_ratios(report: Mapping[str, Any]) -> Report:
+    """``report`` (the model's scores merged with the references) with the pose ratios.
+
+    ``rr_vs_mean_pose`` and ``pa_vs_mean_pose``: root-relative MPJPE and PA-MPJPE over the
+    mean pose's, per entry (below 1: the model sees more of the body than the mean pose).
+    """
+
+    def one(entry: Mapping[str, Any]) -> dict[str, Any]:
+        out = dict(entry)
+        for name, model, reference in (
+            ("rr_vs_mean_pose", "rr_mpjpe_mm", "mean_pose_rr_mpjpe_mm"),
+            ("pa_vs_mean_pose", "pa_mpjpe_mm", "mean_pose_pa_mpjpe_mm"),
+        ):
+            if entry.get(model) is not None and entry.get(reference):
+                out[name] = entry[model] / entry[reference]
+        return out
+
+    return {
+        "overall": one(report.get("overall", {})),
+        "profiles": {p: one(e) for p, e in report.get("profiles", {}).items()},
+    }
+
+
 def merge(*reports: Mapping[str, Any]) -> Report:
     """Reports joined entry by entry (later reports win on equal keys)."""
     overall: dict[str, Any] = {}
@@ -282,5 +305,6 @@ __all__ = [
     "reference_scores",
     "scene_mean_prediction",
     "score",
+    "with_pose_ratios",
     "task_scores",
 ]

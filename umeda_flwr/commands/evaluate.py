@@ -30,6 +30,7 @@ from umeda_flwr.evaluation import (
     merge,
     reference_scores,
     score,
+    with_pose_ratios,
 )
 
 RUN_FILES = ("config.toml", "results.json", "model.pt")
@@ -235,7 +236,8 @@ def evaluate_run(
     pids = _progress("  clients")(range(run.num_partitions))
     train = training_labels(run.cfg, run.num_partitions, pids)
     echo(f"  {len(train)} training labels in {time.perf_counter() - start:.1f} s")
-    report = merge(score(held, estimates), reference_scores(train, held, scene_priors(cfg)))
+    references = reference_scores(train, held, scene_priors(cfg))
+    report = with_pose_ratios(merge(score(held, estimates), references))
     return {
         "run": str(run.folder),
         "dataset": cfg.dataset,
@@ -290,6 +292,13 @@ COLUMNS = (
         ),
     ),
     ("majority", (("top-1 %", "majority_top1", ".1f"),)),
+    (
+        "x mean pose",
+        (
+            ("root-rel.", "rr_vs_mean_pose", ".2f"),
+            ("PA", "pa_vs_mean_pose", ".2f"),
+        ),
+    ),
 )
 
 
