@@ -145,6 +145,15 @@ def test_summary_mean_and_sample_std(tmp_path):
     quiet["final"] = {k: v for k, v in quiet["final"].items() if not k.startswith("fed_")}
     (row,) = summarize(experiment, {"fedavg": [quiet]})
     assert row["fed_mpjpe_mm_mean"] == "" and row["mpjpe_mm_mean"] == pytest.approx(500.0)
+    # The pose against the mean pose: empty for runs made before it was recorded.
+    assert row["rr_mpjpe_mm_mean"] == "" and row["mean_pose_rr_mpjpe_mm"] == ""
+    posed = [_record(500.0, 10.0, 60.0), _record(600.0, 20.0, 80.0)]
+    for record, rr in zip(posed, (110.0, 130.0), strict=True):
+        refs = {"mean_pose_rr_mpjpe_mm": 160.0, "mean_pose_pa_mpjpe_mm": 120.0, "majority_top1": 8}
+        record["final"].update({"rr_mpjpe_mm": rr, **refs})
+    (row,) = summarize(experiment, {"fedavg": posed})
+    assert row["rr_mpjpe_mm_mean"] == pytest.approx(120.0)
+    assert row["mean_pose_rr_mpjpe_mm"] == 160.0 and row["majority_top1"] == 8.0
 
 
 def test_local_runs_are_scored_by_their_clients_own_models():

@@ -25,7 +25,11 @@ SUMMARY_COLUMNS = [
     "strategy",
     "seeds",
     *[f"{m}_{s}" for m in METRICS for s in ("mean", "std")],
+    "rr_mpjpe_mm_mean",
     "pa_mpjpe_mm_mean",
+    "mean_pose_rr_mpjpe_mm",
+    "mean_pose_pa_mpjpe_mm",
+    "majority_top1",
     "fed_mpjpe_mm_mean",
     "fed_loc_rmse_cm_mean",
     "mean_predictor_mpjpe_mm",
@@ -102,6 +106,15 @@ def summarize(
         for metric in METRICS:
             row[f"{metric}_mean"], row[f"{metric}_std"] = _mean_std([s[metric] for s in scores])
         row["pa_mpjpe_mm_mean"] = _mean_std([s["pa_mpjpe_mm"] for s in scores])[0]
+        # The pose against the mean pose; runs made before these were recorded leave them empty.
+        for key, column in (
+            ("rr_mpjpe_mm", "rr_mpjpe_mm_mean"),
+            ("mean_pose_rr_mpjpe_mm", "mean_pose_rr_mpjpe_mm"),
+            ("mean_pose_pa_mpjpe_mm", "mean_pose_pa_mpjpe_mm"),
+            ("majority_top1", "majority_top1"),
+        ):
+            values = [r["final"].get(key) for r in records]
+            row[column] = "" if None in values else _mean_std([float(v) for v in values])[0]
         for key in ("fed_mpjpe_mm", "fed_loc_rmse_cm"):
             # Absent when the clients never evaluate (fraction-evaluate = 0): left empty.
             fed = [r["final"].get(key) for r in records]
