@@ -206,7 +206,7 @@ def test_resume_checks_folder_checkpoint_and_config(tmp_path):
     done = _fake_finished_run(tmp_path / "done", **{"num-server-rounds": 1})
     with pytest.raises(ConfigError, match="num-server-rounds > 1"):
         run_server(run_config(**{"num-server-rounds": 1, "resume": done}))
-    with pytest.raises(ConfigError, match="lr: 0.001 -> 0.5"):
+    with pytest.raises(ConfigError, match=f"lr: {UmedaConfig().lr} -> 0.5"):
         run_server(run_config(**{"num-server-rounds": 2, "resume": done, "lr": 0.5}))
 
 

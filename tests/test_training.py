@@ -133,6 +133,15 @@ def test_by_default_the_locator_anneals_all_run_and_the_rest_only_at_the_end():
     assert flat.locator_lr(7) == pytest.approx(WIFI_LOCATOR_LR_SCALE * flat.lr)
 
 
+def test_the_default_locator_peaks_at_the_lr_it_was_measured_at():
+    # Issue 37 raised lr to 1.5e-3 and kept the locator's peak at 3e-3 (docs/model.md).
+    assert UmedaConfig().locator_lr(1) == pytest.approx(0.003)
+    old = UmedaConfig.from_run_config({"lr": 0.001, "locator-lr-scale": 3.0})
+    assert old.locator_lr(1) == pytest.approx(0.003)
+    with pytest.raises(ConfigError, match="locator-lr-scale"):
+        UmedaConfig.from_run_config({"locator-lr-scale": 0.0})
+
+
 @pytest.mark.parametrize(
     ("key", "value"),
     [("lr-schedule", "step"), ("locator-lr-schedule", "step"), ("single-view", 1.5)],

@@ -64,8 +64,9 @@ LATE_DECAY_SHARE = 0.25
 # each in one room. Measured in the in-process harness (seed 0, test seed 5;
 # docs/model.md, rows h, j, l, m): 3x takes A-wifi from 80.2 to 75.3 cm; with
 # everything at a constant lr it ends at 80.6 cm, while the encoder learns posture and
-# action better at a constant lr than on the cosine schedule.
-WIFI_LOCATOR_LR_SCALE = 3.0
+# action better at a constant lr than on the cosine schedule. Its peak stays 3e-3 since
+# issue 37 raised ``lr`` to 1.5e-3 (``locator-lr-scale`` 2; 3 before, PREDATING_VALUES).
+WIFI_LOCATOR_LR_SCALE = 2.0
 NORM_ACTIONS = ("drop", "clip")
 # The file a run folder's latest checkpoint lives in (umeda_flwr/checkpoint.py writes it).
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -292,6 +293,7 @@ PREDATING_VALUES: dict[str, Any] = {
     "aggregation.locator-momentum": 0.0,
     "logit-adjustment": False,
     "action-loss-weight": 1.0,
+    "locator-lr-scale": 3.0,
 }
 
 
@@ -568,11 +570,12 @@ class UmedaConfig:
     fraction_evaluate: float = 1.0
     evaluate_every: int = 5
     min_available_nodes: int = 2
-    local_steps: int = 35
-    batch_size: int = 32
-    lr: float = 1e-3
+    local_steps: int = 56
+    batch_size: int = 16
+    lr: float = 1.5e-3
     lr_schedule: str = "late-cosine"
     locator_lr_schedule: str = "cosine"
+    locator_lr_scale: float = WIFI_LOCATOR_LR_SCALE
     weight_decay: float = 1e-4
     single_view: float = 0.0
     logit_adjustment: bool = True
@@ -620,6 +623,7 @@ class UmedaConfig:
             "locator-lr-schedule",
             f"must be one of {LR_SCHEDULES}, got {self.locator_lr_schedule!r}",
         )
+        _check(self.locator_lr_scale > 0.0, "locator-lr-scale", "must be > 0")
         _check(self.weight_decay >= 0.0, "weight-decay", "must be >= 0")
         _check(0.0 <= self.single_view <= 1.0, "single-view", "must be in [0, 1]")
         _check(
@@ -700,12 +704,12 @@ class UmedaConfig:
         return self.lr * self._schedule(self.lr_schedule, server_round)
 
     def locator_lr(self, server_round: int) -> float:
-        """The Wi-Fi locator's learning rate, ``WIFI_LOCATOR_LR_SCALE * lr`` on its own schedule.
+        """The Wi-Fi locator's learning rate, ``locator-lr-scale * lr`` on its own schedule.
 
         ``locator-lr-schedule`` takes :meth:`round_lr`'s schedules; cosine by default.
         """
         scale = self._schedule(self.locator_lr_schedule, server_round)
-        return WIFI_LOCATOR_LR_SCALE * self.lr * scale
+        return self.locator_lr_scale * self.lr * scale
 
     def _schedule(self, name: str, server_round: int) -> float:
         """The share of the peak lr that schedule ``name`` gives ``server_round``."""

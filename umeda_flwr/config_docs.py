@@ -52,8 +52,12 @@ KEY_HELP: dict[str, str] = {
         "run"
     ),
     "locator-lr-schedule": (
-        "the same for the Wi-Fi locator, which trains at 3 x `lr` (its cosine runs from "
-        "3 x `lr` to 0.15 x `lr`)"
+        "the same for the Wi-Fi locator, which trains at `locator-lr-scale` x `lr` (its "
+        "cosine runs from 2 x `lr` to 0.1 x `lr` by default)"
+    ),
+    "locator-lr-scale": (
+        "the Wi-Fi locator's lr over `lr`: 2 x 1.5e-3 keeps its peak at 3e-3, what it was "
+        "measured at (3 x 1e-3 before issue 37)"
     ),
     "weight-decay": "AdamW weight decay",
     "single-view": (
