@@ -99,8 +99,9 @@ UNCOVERED_ROUTES = {
 
 def privacy_guard(msg: Message, context: Context, call_next: ClientAppCallable) -> Message:
     """Enforce the node's policy and the run's DP on every reply (the module docstring)."""
-    route = msg.metadata.message_type
-    if route.split(".")[0] == "query":
+    category, _, action = msg.metadata.message_type.partition(".")
+    route = f"{category}.{action}" if action and action != "default" else category
+    if category == "query":
         return call_next(msg, context)  # the partition query: the node's public ID only
     cfg = UmedaConfig.from_run_config(context.run_config)
     try:
@@ -119,8 +120,8 @@ def privacy_guard(msg: Message, context: Context, call_next: ClientAppCallable) 
             )
     if cfg.privacy.mechanism == "none":
         return call_next(msg, context)
-    if route in UNCOVERED_ROUTES:
-        why = UNCOVERED_ROUTES[route]
+    if route != "train":  # under DP only the plain train route is privatized: a whitelist
+        why = UNCOVERED_ROUTES.get(route, "no privatization is defined for it")
         return _refuse(
             msg,
             PRIVATE_ROUTE,

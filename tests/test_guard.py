@@ -79,7 +79,15 @@ def _non_kernel_std(update):
 
 
 @pytest.mark.parametrize(
-    "route", ["train.centralized", "train.scaffold", "train.local", "evaluate", "evaluate.local"]
+    "route",
+    [
+        "train.centralized",
+        "train.scaffold",
+        "train.local",
+        "evaluate",
+        "evaluate.local",
+        "evaluate.default",  # the same function as "evaluate", spelled out
+    ],
 )
 def test_a_route_dp_does_not_cover_is_refused_under_dp(route):
     # A strategy plugin that asked for isotropic noise at epsilon 2 but retyped its messages:
@@ -94,7 +102,14 @@ def test_a_route_dp_does_not_cover_is_refused_under_dp(route):
     reply = client_app.app(msg, _context(run_config))
     assert reply.has_error() and not reply.has_content()
     assert reply.error.code == PRIVATE_ROUTE
-    assert route in reply.error.reason
+    assert route.removesuffix(".default") in reply.error.reason
+
+
+def test_the_plain_train_route_spelled_out_is_privatized():
+    run_config = _run_config(**PRIVATE)
+    msg, sent = _message(run_config, message_type="train.default")
+    reply = client_app.app(msg, _context(run_config))
+    assert _non_kernel_std(_update(reply, sent)) == pytest.approx(1.99, rel=0.1)
 
 
 def test_without_dp_every_route_still_answers():
