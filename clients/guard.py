@@ -16,7 +16,8 @@ It enforces, in this order:
    every partition's raw data), ``train.scaffold`` (its control variate is an unclipped,
    un-noised mean gradient), ``train.local`` and ``evaluate.local`` (the client's own model),
    and plain ``evaluate``: its scores are measured on the private held-out split, so under
-   DP the server scores the global model on its own held-out set instead.
+   DP the server scores the global model on its own held-out set instead. It is a
+   whitelist: every route but ``train`` is refused under DP, also one added later.
 3. **The budget.** The node's ledger (``umeda_flwr/privacy/ledger.py``; a file in
    ``ledger-dir``, else ``context.state``) composes the run's releases against the run's
    budget (``privacy.calibration='total'``) and all of the node's releases against
