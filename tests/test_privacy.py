@@ -4,7 +4,6 @@ Noise is checked by measuring it; calibration against values computed independen
 high-precision privacy-loss integral with mpmath, Opacus' RDP accountant).
 """
 
-import json
 import math
 
 import mpmath
@@ -19,7 +18,7 @@ from torch.overrides import TorchFunctionMode
 
 from umeda_flwr.config import UmedaConfig
 from umeda_flwr.privacy import accounting, spdp
-from umeda_flwr.privacy.accounting import BudgetExhausted, ClientAccountant
+from umeda_flwr.privacy.ledger import NodeLedger, Release
 
 # ---------------------------------------------------------------- helpers
 
@@ -516,9 +515,9 @@ def test_one_release_at_epsilon_two_reports_two():
     )
     assert plan.epsilon_total() == pytest.approx(2.0, abs=1e-6)
     assert plan.epsilon_total_rdp() == pytest.approx(2.1732, abs=1e-3)  # the issue's 2.17
-    ledger = ClientAccountant(plan)
-    assert ledger.spend() == pytest.approx(2.0, abs=1e-6)
-    assert ledger.epsilon_spent_rdp() == pytest.approx(plan.epsilon_total_rdp())
+    ledger = NodeLedger()
+    ledger.record(Release(run="r", round=1, mechanism="spdp", z=plan.noise_multiplier))
+    assert ledger.epsilon(plan.delta) == pytest.approx(2.0, abs=1e-6)
 
 
 # ---------------------------------------------------------------- RDP vs Opacus
@@ -634,101 +633,6 @@ def test_calibrate_rejects_bad_arguments_by_name(name, kwargs):
     arguments = dict(epsilon=1.0, delta=1e-5, clip=1.0, calibration="per-round", releases=5)
     with pytest.raises(ValueError, match=name):
         accounting.calibrate(**{**arguments, **kwargs})
-
-
-# ---------------------------------------------------------------- ClientAccountant
-
-
-def test_client_accountant_spends_then_refuses_over_budget():
-    calibration = accounting.calibrate(
-        epsilon=1.0, delta=1e-5, clip=1.0, calibration="total", releases=5
-    )
-    ledger = ClientAccountant(calibration)
-    assert ledger.budget == 1.0 and ledger.releases == 0 and ledger.epsilon_spent() == 0.0
-    spent = [ledger.spend() for _ in range(5)]
-    assert spent == sorted(spent) and spent[0] > 0 and spent[-1] <= 1.0 + 1e-12
-    assert ledger.would_exceed()
-    with pytest.raises(BudgetExhausted, match="budget"):
-        ledger.spend()
-    assert ledger.releases == 5 and ledger.epsilon_spent() == spent[-1]
-
-
-def test_per_round_accountant_has_no_budget_but_epsilon_grows():
-    calibration = accounting.calibrate(
-        epsilon=2.0, delta=1e-5, clip=1.0, calibration="per-round", releases=3
-    )
-    ledger = ClientAccountant(calibration)
-    assert ledger.budget is None
-    spent = [ledger.spend() for _ in range(10)]  # past the plan: no refusal
-    assert not ledger.would_exceed()
-    assert all(b > a for a, b in zip(spent, spent[1:], strict=False))
-    assert spent[0] == accounting.exact_epsilon(
-        noise_multiplier=calibration.noise_multiplier, releases=1, delta=1e-5
-    )
-
-
-def test_client_accountant_json_round_trip_and_calibration_change():
-    calibration = accounting.calibrate(
-        epsilon=3.0, delta=1e-5, clip=1.0, calibration="total", releases=10
-    )
-    ledger = ClientAccountant(calibration)
-    for _ in range(4):
-        ledger.spend()
-    text = ledger.to_json()
-    assert isinstance(json.loads(text), dict)
-    restored = ClientAccountant.from_json(calibration, text)
-    assert restored.releases == 4 and restored.epsilon_spent() == ledger.epsilon_spent()
-    changed = accounting.calibrate(
-        epsilon=4.0, delta=1e-5, clip=1.0, calibration="total", releases=10
-    )
-    with pytest.raises(ValueError, match="changed"):
-        ClientAccountant.from_json(changed, text)
-    with pytest.raises(ValueError, match="ledger"):
-        ClientAccountant.from_json(calibration, "not json")
-
-
-def test_client_accountant_starts_from_prior_releases():
-    calibration = accounting.calibrate(
-        epsilon=3.0, delta=1e-5, clip=1.0, calibration="total", releases=10
-    )
-    resumed = ClientAccountant(calibration, releases=4)
-    fresh = ClientAccountant(calibration)
-    for _ in range(4):
-        fresh.spend()
-    assert resumed.releases == 4 and resumed.epsilon_spent() == fresh.epsilon_spent()
-    assert resumed.to_json() != fresh.to_json()  # one event of 4 against four of 1
-    with pytest.raises(ValueError, match="releases"):
-        ClientAccountant(calibration, releases=-1)
-
-
-def test_client_accountant_carries_a_noise_change_by_composing_both():
-    delta = 1e-5
-    loose = accounting.calibrate(
-        epsilon=4.0, delta=delta, clip=1.0, calibration="per-round", releases=5
-    )
-    tight = accounting.calibrate(
-        epsilon=1.0, delta=delta, clip=1.0, calibration="per-round", releases=5
-    )
-    ledger = ClientAccountant(loose)
-    ledger.spend()
-    ledger.spend()
-    moved = ClientAccountant.from_json(tight, ledger.to_json())
-    moved.spend()
-    # Two releases at the loose noise and one at the tight: one Gaussian mechanism with
-    # 1 / z^2 = sum 1 / z_i^2 (closed form); RDP checked against Opacus' independent sum.
-    multipliers = (loose.noise_multiplier,) * 2 + (tight.noise_multiplier,)
-    composed = sum(z**-2 for z in multipliers) ** -0.5
-    assert moved.releases == 3
-    assert moved.epsilon_spent() == pytest.approx(_exact_epsilon(composed, 1, delta), rel=1e-9)
-    pld_eps = _pld_epsilon([(loose.noise_multiplier, 2), (tight.noise_multiplier, 1)], delta)
-    assert moved.epsilon_spent() * (1 - 1e-9) <= pld_eps <= moved.epsilon_spent() * (1 + 1e-4)
-    from opacus.accountants import RDPAccountant
-
-    reference = RDPAccountant()
-    for multiplier in multipliers:
-        reference.step(noise_multiplier=multiplier, sample_rate=1.0)
-    assert moved.epsilon_spent_rdp() == pytest.approx(reference.get_epsilon(delta=delta), rel=0.03)
-    assert moved.epsilon_spent() < ClientAccountant(loose, releases=3).epsilon_spent()
 
 
 # ---------------------------------------------------------------- noise on the mean

@@ -19,8 +19,8 @@ reports 2.00, where RDP's conversion reports 2.17. RDP (:func:`rdp_epsilon`, Flo
 dp-accounting's PLD accountant, a 40-digit integral and Opacus' PRV accountant. (A PLD
 accountant gives the same to five digits but costs seconds to minutes and gigabytes at large
 epsilon; it becomes necessary once amplification by sampling is claimed, which local noise
-never may.) ``get_sigma_gaussian`` calibrates one release; a client's ledger keeps its
-releases in Flower's ``RdpAccountant`` state.
+never may.) ``get_sigma_gaussian`` calibrates one release; a node's ledger
+(``umeda_flwr/privacy/ledger.py``) composes its releases with :func:`composed_epsilon`.
 
 The client adds its noise itself, so the server sees each of its releases: a client's loss
 composes over the rounds it took part in, with no amplification by sampling. Adjacency is
@@ -30,7 +30,6 @@ client (replace-one) the sensitivity is ``2 C``, i.e. the noise multiplier halve
 
 from __future__ import annotations
 
-import json
 import math
 import numbers
 from collections.abc import Iterable
@@ -46,10 +45,6 @@ from flwr.serverapp import (
 from scipy.special import log_ndtr
 
 from umeda_flwr.config import CALIBRATIONS, UmedaConfig
-
-
-class BudgetExhausted(Exception):
-    """Raised when one more release would take a client past its privacy budget."""
 
 
 def gaussian_delta(*, sigma: float, epsilon: float, sensitivity: float = 1.0) -> float:
@@ -224,7 +219,7 @@ def planned_releases(*, num_rounds: int, fraction_train: float) -> int:
     """Expected number of rounds a client takes part in, ``ceil(fraction_train * num_rounds)``.
 
     Under random sampling a client may be picked more often than this; with a ``"total"``
-    calibration its :class:`ClientAccountant` then refuses the extra rounds.
+    calibration the node's ledger (``clients/guard.py``) then refuses the extra rounds.
 
     Parameters
     ----------
@@ -374,119 +369,6 @@ def run_calibration(cfg: UmedaConfig) -> Calibration:
     )
 
 
-class ClientAccountant:
-    """One client's privacy ledger over the rounds it takes part in.
-
-    Every release records one Gaussian event with the calibration's noise multiplier in a
-    Flower ``RdpAccountant``, whose ``state_dict()`` is the ledger (kept in ``context.state``
-    as :meth:`to_json`). Epsilon spent is the exact composition of the recorded events at
-    ``calibration.delta``, and a ``"total"`` calibration's budget is checked against it; the
-    accountant's own RDP epsilon is the cross-check (:meth:`epsilon_spent_rdp`).
-
-    Parameters
-    ----------
-    calibration : Calibration
-        The run's calibration.
-    releases : int
-        Releases already spent before this ledger (a resumed run's count from the server).
-
-    """
-
-    def __init__(self, calibration: Calibration, *, releases: int = 0) -> None:
-        _check_count("releases", releases, minimum=0)
-        self.calibration = calibration
-        budget = calibration.epsilon if calibration.calibration == "total" else None
-        self._ledger = RdpAccountant(_flower_config(calibration.delta, budget))
-        self._event = _flower_event(calibration.noise_multiplier)
-        if releases:
-            self._ledger.compose(self._event, count=releases)
-
-    @property
-    def budget(self) -> float | None:
-        """The run budget epsilon (``"total"``), or ``None`` (``"per-round"``: no run budget)."""
-        return self._ledger.config.max_epsilon
-
-    @property
-    def releases(self) -> int:
-        """Releases recorded so far."""
-        return self._ledger.num_releases
-
-    def epsilon_spent(self) -> float:
-        """Epsilon of the releases so far, composed exactly (0 before any)."""
-        return composed_epsilon(self._events(), self.calibration.delta)
-
-    def epsilon_spent_rdp(self) -> float:
-        """The same by RDP (Flower's accountant), the looser cross-check."""
-        if not self.releases:
-            return 0.0
-        return self._ledger.get_epsilon(self.calibration.delta)
-
-    def would_exceed(self) -> bool:
-        """Whether one more release would pass the budget (never, without a budget)."""
-        if self.budget is None:
-            return False
-        # Decided on delta at the budget, as the calibration was: no epsilon rounding enters.
-        after = composed_multiplier([*self._events(), (self.calibration.noise_multiplier, 1)])
-        return gaussian_delta(sigma=after, epsilon=self.budget) > self.calibration.delta
-
-    def spend(self) -> float:
-        """Record one release and return the new epsilon spent.
-
-        Raises
-        ------
-        BudgetExhausted
-            If the release would pass the budget; nothing is recorded then.
-
-        """
-        if self.would_exceed():
-            raise BudgetExhausted(
-                f"privacy budget exhausted: this client's budget is epsilon={self.budget:g} "
-                f"at delta={self.calibration.delta:g} for the whole run; {self.releases} "
-                f"releases have spent epsilon={self.epsilon_spent():.4g}, so it refuses one more"
-            )
-        self._ledger.compose(self._event)
-        return self.epsilon_spent()
-
-    def to_json(self) -> str:
-        """The ledger as a JSON string: Flower's accountant ``state_dict()``."""
-        return json.dumps(self._ledger.state_dict(), sort_keys=True)
-
-    @classmethod
-    def from_json(cls, calibration: Calibration, text: str) -> ClientAccountant:
-        """Restore a ledger written by :meth:`to_json` for the same budget and delta.
-
-        Each stored release keeps the noise multiplier it was made with, so a ledger carries
-        over a change of noise; a changed budget or delta is refused.
-
-        Raises
-        ------
-        ValueError
-            If ``text`` is not such a ledger, or its budget or delta changed.
-
-        """
-        try:
-            state = json.loads(text)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"not a privacy ledger: {text[:80]!r}") from exc
-        accountant = cls(calibration)
-        if not isinstance(state, dict):
-            raise ValueError(f"not a privacy ledger: {text[:80]!r}")
-        try:
-            accountant._ledger.load_state_dict(state)
-        except ValueError as exc:
-            raise ValueError(
-                f"this privacy ledger does not fit the run (budget epsilon={accountant.budget}, "
-                f"delta={calibration.delta:g}): {exc} If the budget or delta changed since it "
-                "was written, the epsilon it spent cannot be carried over."
-            ) from exc
-        return accountant
-
-    def _events(self) -> list[tuple[float, int]]:
-        """The recorded releases as (noise multiplier, count) pairs."""
-        compositions = self._ledger.state_dict()["compositions"]
-        return [(c["event"]["noise_multiplier"], c["count"]) for c in compositions]
-
-
 def composed_multiplier(events: Iterable[tuple[float, int]]) -> float:
     """The one Gaussian mechanism's multiplier, ``(sum count / z_i^2)^(-1/2)``; inf for none."""
     precision = sum(count / multiplier**2 for multiplier, count in events)
@@ -530,13 +412,12 @@ def _log_gaussian_delta(multiplier: float, epsilon: float) -> float:
     return log_first + math.log(-math.expm1(log_ratio))
 
 
-def _flower_config(delta: float, max_epsilon: float | None = None) -> PrivacyConfig:
+def _flower_config(delta: float) -> PrivacyConfig:
     return PrivacyConfig(
         target_delta=delta,
         population_size=1,
         neighboring_relation=NeighboringRelation.ADD_OR_REMOVE_ONE,
         sampling_method=SamplingMethod.NO_AMPLIFICATION,
-        max_epsilon=max_epsilon,
     )
 
 
