@@ -211,9 +211,7 @@ def node_settings(
     path = environ.get(NODE_CONFIG_ENV, "").strip()
     if not path:
         return dict(node_config)
-    file_settings = _read_node_file(Path(path).expanduser())
-    partitions = file_settings.pop("partition", {})
-    settings = dict(file_settings)
+    settings, partitions = _read_node_file(Path(path).expanduser())
     pid = node_config.get("partition-id")
     if pid is not None and isinstance(partitions, dict):
         own = partitions.get(str(pid), {})
@@ -224,16 +222,15 @@ def node_settings(
     return settings
 
 
-def _read_node_file(path: Path) -> dict[str, Any]:
+def _read_node_file(path: Path) -> tuple[dict[str, Any], Any]:
+    """The file's keys for every node (flattened) and its ``partition`` tables."""
     try:
         with path.open("rb") as f:
             data = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError) as err:
         raise PolicyError(f"{NODE_CONFIG_ENV}={path}: cannot read it: {err}") from None
     partitions = data.pop("partition", {})
-    out = _flatten(data)
-    out["partition"] = partitions
-    return out
+    return _flatten(data), partitions
 
 
 def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
